@@ -1,0 +1,117 @@
+"""The interface every rsajax world follows.
+
+A world is a set of pure functions over `flax.struct.dataclass` pytrees:
+
+    state = world.reset(key, params)            # one episode's first state
+    state = world.step(state, action, params)   # one agent step (1/50 s)
+
+`state` is Brax's `State` (`brax.envs.base.State`), so Brax's wrappers and trainers
+accept the worlds through `BraxAdapter`. Its fields, for one env (vmap for a batch):
+
+    pipeline_state  the world's physical state (its own dataclass)
+    obs             [observation_size] float32, the spec's layout (unnormalised)
+    reward          [] float32, this variant's reward for the step
+    done            [] float32, 1.0 when terminated or truncated (Brax's convention)
+    metrics         {} (free for wrappers)
+    info            a dict of per-env scalars, always holding:
+        "rng"         [2] uint32 key the next step draws its randomness from
+        "steps"       [] int32 agent steps taken in this episode
+        "terminated"  [] float32 1.0 when the episode ended by an event of the world
+        "truncated"   [] float32 1.0 when it ended by the time limit alone
+        "success", "crash", "timeout"  [] float32 outcome flags (0/1), set on the last step
+
+Termination and truncation are kept apart so that value targets bootstrap through a
+time-limit end and not through a crash. `params` is a dataclass of physical and task
+constants, a pytree, so it can be vmapped or randomised per env.
+
+`autoreset_step` is the one place where episodes restart: it draws a fresh key for
+every reset (no cached first state) and keeps the finished episode's last observation
+in `info["final_obs"]`.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env as BraxEnv
+from brax.envs.base import State
+
+__all__ = ["State", "World", "autoreset_step", "BraxAdapter", "OUTCOME_KEYS"]
+
+OUTCOME_KEYS = ("success", "crash", "timeout")
+
+
+class World(Protocol):
+    """What `registry.make(name)` returns: a namespace of pure functions."""
+
+    name: str
+    observation_size: int
+    action_size: int
+
+    def default_params(self) -> Any: ...
+
+    def reset(self, key: jax.Array, params: Any) -> State: ...
+
+    def step(self, state: State, action: jax.Array, params: Any) -> State: ...
+
+
+def autoreset_step(world: World, state: State, action: jax.Array, params: Any) -> State:
+    """Step one env; where the episode ended, start a new one from a fresh key.
+
+    The returned state keeps this step's `reward`, `done` and the outcome flags of the
+    episode that just ended (so a rollout records them), while `obs`,
+    `pipeline_state` and the counters are those of the new episode's first state.
+    The last observation of the finished episode is in `info["final_obs"]`, for
+    bootstrapping truncated episodes. Shapes as for one env; vmap for a batch.
+    """
+    stepped = world.step(state, action, params)
+    rng, reset_key = jax.random.split(stepped.info["rng"])
+    fresh = world.reset(reset_key, params)
+    done = stepped.done > 0.5
+
+    def pick(new, old):  # done is a scalar per env, so it broadcasts over any leaf
+        return jnp.where(done, new, old)
+
+    merged_pipeline = jax.tree.map(pick, fresh.pipeline_state, stepped.pipeline_state)
+    merged_obs = jnp.where(done, fresh.obs, stepped.obs)
+    info = dict(stepped.info)
+    for k, v in fresh.info.items():
+        if k in OUTCOME_KEYS or k in ("terminated", "truncated"):
+            continue  # keep the finished episode's flags for this transition
+        info[k] = jax.tree.map(pick, v, stepped.info[k])
+    info["rng"] = jnp.where(done, fresh.info["rng"], rng)
+    info["final_obs"] = stepped.obs
+    return stepped.replace(pipeline_state=merged_pipeline, obs=merged_obs, info=info)
+
+
+class BraxAdapter(BraxEnv):
+    """Binds a world to fixed params so Brax's wrappers and trainers can drive it.
+
+    Brax's `Env.reset(rng)` / `Env.step(state, action)` take no params; this class
+    closes over them. Brax's own auto-reset wrapper caches the first state; use
+    `autoreset_step` in this project's own loops instead.
+    """
+
+    def __init__(self, world: World, params: Any | None = None):
+        self._world = world
+        self._params = world.default_params() if params is None else params
+
+    def reset(self, rng: jax.Array) -> State:
+        return self._world.reset(rng, self._params)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        return self._world.step(state, action, self._params)
+
+    @property
+    def observation_size(self) -> int:
+        return self._world.observation_size
+
+    @property
+    def action_size(self) -> int:
+        return self._world.action_size
+
+    @property
+    def backend(self) -> str:
+        return "rsajax"

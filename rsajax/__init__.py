@@ -1,0 +1,3 @@
+"""rsajax: Residual Policy Learning for Shared Autonomy, in JAX."""
+
+__version__ = "0.1.0"
