@@ -1,0 +1,131 @@
+"""The project's model-file format: one ``.npz`` per model, no pickle.
+
+A model file holds flattened parameter arrays (``"<tree>/<path>/<leaf>"``, e.g.
+``"policy/params/fc1/kernel"``) and one ``"__header__"`` entry: UTF-8 JSON bytes stored as a
+``uint8`` array, so the file loads with ``np.load(..., allow_pickle=False)``. The header says
+what the model is::
+
+    {"format": "rsajax-model", "version": 1, "kind": "bc_pilot", "world": "lunar",
+     "layout": {"policy": {"module": "GaussianPolicy", "in_size": 9, ...}},
+     "obs_normalisation": {"mean": [...], "std": [...], "note": "..."}, ...}
+
+Files are written atomically (temp file, fsync, rename) and never overwritten. Training-run
+checkpoints live elsewhere (:mod:`rsajax.checkpoint`); this is for finished models.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["FORMAT", "VERSION", "ModelFileError", "save_model", "load_model"]
+
+FORMAT = "rsajax-model"
+VERSION = 1
+_HEADER = "__header__"
+
+
+class ModelFileError(ValueError):
+    """A model file is missing, malformed, or not the kind of model asked for."""
+
+
+def _flatten(tree: Any, prefix: str, out: dict[str, np.ndarray]) -> None:
+    if isinstance(tree, dict):
+        if not tree:
+            raise ModelFileError(f"empty sub-tree at {prefix!r}")
+        for key, value in tree.items():
+            if not isinstance(key, str) or not key or "/" in key:
+                raise ModelFileError(f"parameter key {key!r} under {prefix!r} is not a plain name")
+            _flatten(value, f"{prefix}/{key}", out)
+    else:
+        array = np.asarray(tree)
+        if array.dtype.kind != "f":
+            raise ModelFileError(f"{prefix} has dtype {array.dtype}, expected floats")
+        out[prefix] = array.astype(np.float32)
+
+
+def _unflatten(flat: dict[str, np.ndarray]) -> dict:
+    trees: dict = {}
+    for key, value in flat.items():
+        node = trees
+        *parents, leaf = key.split("/")
+        for name in parents:
+            node = node.setdefault(name, {})
+            if not isinstance(node, dict):
+                raise ModelFileError(f"parameter {key!r} collides with a leaf")
+        node[leaf] = value
+    return trees
+
+
+def save_model(path: str | os.PathLike, header: dict, trees: dict[str, Any]) -> Path:
+    """Write ``trees`` (name -> nested dict of arrays) and ``header`` to a new ``.npz`` file.
+
+    ``header`` must hold ``kind``; ``format`` and ``version`` are added. Refuses to overwrite
+    an existing file. Returns the path written.
+    """
+    path = Path(path)
+    if path.suffix != ".npz":
+        raise ModelFileError(f"{path}: model files end in .npz")
+    if path.exists():
+        raise ModelFileError(f"{path}: already exists; refusing to overwrite it")
+    if "kind" not in header:
+        raise ModelFileError(f"{path}: header needs a 'kind'")
+    full_header = {"format": FORMAT, "version": VERSION, **header}
+    flat: dict[str, np.ndarray] = {}
+    for name, tree in trees.items():
+        if not name or "/" in name or name == _HEADER:
+            raise ModelFileError(f"{path}: bad tree name {name!r}")
+        _flatten(tree, name, flat)
+    header_bytes = json.dumps(full_header, sort_keys=True).encode("utf-8")
+    flat[_HEADER] = np.frombuffer(header_bytes, dtype=np.uint8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **flat)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes it 0600; a model file is meant to be shared
+        # os.link fails if the target appeared meanwhile, so a race cannot overwrite.
+        os.link(tmp, path)
+    except FileExistsError:
+        raise ModelFileError(f"{path}: already exists; refusing to overwrite it") from None
+    finally:
+        os.unlink(tmp)
+    return path
+
+
+def load_model(path: str | os.PathLike, kind: str | None = None) -> tuple[dict, dict]:
+    """Read a model file -> ``(header, trees)``; with ``kind``, check the header's kind."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            flat = {key: data[key] for key in data.files}
+    except FileNotFoundError:
+        raise ModelFileError(f"{path}: no such model file") from None
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise ModelFileError(f"{path}: not a readable model file ({exc})") from None
+    if _HEADER not in flat:
+        raise ModelFileError(f"{path}: no {_HEADER} entry; not an rsajax model file")
+    try:
+        header = json.loads(flat.pop(_HEADER).astype(np.uint8).tobytes().decode("utf-8"))
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ModelFileError(f"{path}: unreadable header ({exc})") from None
+    if not isinstance(header, dict) or header.get("format") != FORMAT:
+        raise ModelFileError(f"{path}: header does not name the {FORMAT} format")
+    if header.get("version") != VERSION:
+        raise ModelFileError(
+            f"{path}: model format version {header.get('version')!r}, this code reads {VERSION}"
+        )
+    if kind is not None and header.get("kind") != kind:
+        raise ModelFileError(f"{path}: holds a {header.get('kind')!r} model, expected {kind!r}")
+    for key, value in flat.items():
+        if value.dtype != np.float32:
+            raise ModelFileError(f"{path}: {key} has dtype {value.dtype}, expected float32")
+    return header, _unflatten(flat)
