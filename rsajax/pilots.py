@@ -1,0 +1,369 @@
+"""Surrogate pilots: the paper's experts, laggy and noisy experts, and imitation pilots.
+
+A :class:`Pilot` is a namedtuple of pure functions over a batch of ``n`` envs::
+
+    state = pilot.init(key, n)                                 # pytree, leading dim n
+    action, state = pilot.act(pilot.params, state, obs, key)   # obs [n, obs_size] raw
+    state = reset_done(pilot, state, done, key)                # re-init finished envs
+
+``obs`` is the world's raw (unnormalised) observation; pilots normalise it themselves with
+the world's fixed ``OBS_MEAN``/``OBS_STD`` (``(obs - mean) / max(std, 0.01)``, the released
+models' normalisation) and read only the first 9 (lunar) or 15 (drone) values, as the
+released pilots do. Actions are float32 in ``[-1, 1]``. ``params`` is a pytree holding the
+network weights, the normalisation constants and the surrogate's probabilities, so all of
+them can be vmapped, and ``act`` can run inside a jitted training scan.
+
+Randomness is per env: laggy repeats, noise and model switches are independent draws for
+every env (the paper's code drew one per step for its whole vector of envs).
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rsajax.networks import GaussianPolicy, TanhPolicy, gaussian_sample
+
+__all__ = [
+    "Pilot",
+    "WORLD_SIZES",
+    "obs_normalisation",
+    "expert",
+    "gaussian_pilot",
+    "tanh_pilot",
+    "laggy",
+    "noisy",
+    "imitation",
+    "reset_done",
+    "stack_params",
+    "release_lunar_expert",
+    "release_drone_expert",
+    "release_bc_stack",
+    "bc_model_files",
+]
+
+
+class Pilot(NamedTuple):
+    """A batched surrogate pilot; see the module docstring for ``init``/``act``.
+
+    ``action_size`` is known for every pilot built here; ``laggy`` needs it (or an explicit
+    ``action_size=``) to size the repeated action it carries.
+    """
+
+    params: Any
+    init: Callable[[jax.Array, int], Any]
+    act: Callable[[Any, Any, jax.Array, jax.Array], tuple[jax.Array, Any]]
+    name: str
+    action_size: int | None = None
+
+
+# (observation size, action size, number of leading observation values the pilots read)
+WORLD_SIZES = {"lunar": (31, 2, 9), "drone": (15, 4, 15)}
+
+# The spec's normalisation constants (spec-lunar.md, spec-drone.md), used only while the
+# world modules do not exist; tests assert they equal rsajax.envs.{lunar,drone}.OBS_MEAN/STD.
+_SPEC_OBS_STATS = {
+    "lunar": (
+        [0.0024, 0.7034, 0.0347, -0.2975, -0.0375, -0.0126, 0.0528, 0.0550, -0.0248, -1.0000]
+        + [-0.0947, -0.7991, -0.0927, -0.6008, -0.0884, -0.3996, -0.0877, -0.1998, -0.0865]
+        + [0.0000, -0.0876, 0.1998, -0.0892, 0.3996, -0.0901, 0.6008, -0.0882, 0.7991]
+        + [-0.0827, 1.0000, -0.0851],
+        [0.3812, 0.4952, 0.6652, 0.3537, 0.5616, 0.4115, 0.2236, 0.2279, 0.5270, 0.0000]
+        + [0.1382, 0.0000, 0.1300, 0.0000, 0.1248, 0.0000, 0.1140, 0.0000, 0.1124, 0.0000]
+        + [0.1058, 0.0000, 0.1059, 0.0000, 0.1081, 0.0000, 0.1262, 0.0000, 0.1441, 0.0000]
+        + [0.1496],
+    ),
+    "drone": (
+        [0.0043, -0.0065, 0.0965, 0.7479, -0.0983, -2.4260, -0.0219, -0.0484, 0.3360]
+        + [-0.0124, -0.0320, 0.0437, 0.0000, 0.0000, 0.0570],
+        [0.2092, 0.2249, 0.0903, 4.4870, 4.4999, 4.6344, 0.4893, 0.2624, 2.6024, 0.2528]
+        + [0.2541, 0.5348, 0.3333, 0.3333, 0.0455],
+    ),
+}
+_STD_FLOOR = 0.01
+
+
+def _check_world(world: str) -> None:
+    if world not in WORLD_SIZES:
+        raise ValueError(f"unknown world {world!r}; pilots exist for {sorted(WORLD_SIZES)}")
+
+
+def obs_normalisation(world: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(mean[obs_size], scale[obs_size])`` float32 with ``scale = max(std, 0.01)``.
+
+    Taken from ``rsajax.envs.<world>`` (``OBS_MEAN``, ``OBS_STD``) when that module exists,
+    else from the spec's table above.
+    """
+    _check_world(world)
+    module_name = f"rsajax.envs.{world}"
+    try:
+        module = importlib.import_module(module_name)
+        mean, std = module.OBS_MEAN, module.OBS_STD
+    except ModuleNotFoundError as exc:
+        if exc.name != module_name:
+            raise
+        mean, std = _SPEC_OBS_STATS[world]
+    mean = np.asarray(mean, dtype=np.float32)
+    scale = np.maximum(np.asarray(std, dtype=np.float32), np.float32(_STD_FLOOR))
+    return mean, scale
+
+
+def _probability(name: str, p: Any) -> jax.Array:
+    value = float(p)
+    if not np.isfinite(value) or not 0.0 <= value <= 1.0:
+        raise ValueError(f"{name} must be a probability in [0, 1], got {p!r}")
+    return jnp.float32(value)
+
+
+def _net_sizes(net_params: Any, out_layer: str, what: str) -> tuple[int, int, tuple[int, int]]:
+    """(input size, action size, hidden sizes) read off a flax params tree's shapes."""
+    try:
+        layers = net_params["params"]
+        fc1, fc2 = layers["fc1"]["kernel"].shape, layers["fc2"]["kernel"].shape
+        out = layers[out_layer]["kernel"].shape
+    except (KeyError, TypeError, AttributeError) as exc:
+        raise ValueError(f"{what}: not a {{'params': {{fc1, fc2, {out_layer}}}}} tree") from exc
+    return fc1[-2], out[-1], (fc1[-1], fc2[-1])
+
+
+def _obs_input(world: str, in_size: int, what: str) -> tuple[jax.Array, jax.Array]:
+    _check_world(world)
+    n_read = WORLD_SIZES[world][2]
+    if in_size != n_read:
+        raise ValueError(f"{what}: network reads {in_size} values, {world} pilots read {n_read}")
+    mean, scale = obs_normalisation(world)
+    return jnp.asarray(mean[:n_read]), jnp.asarray(scale[:n_read])
+
+
+def _normalised(params: dict, obs: jax.Array, world: str, what: str) -> jax.Array:
+    obs_size = WORLD_SIZES[world][0]
+    if obs.ndim != 2 or obs.shape[1] != obs_size:
+        raise ValueError(f"{what}: obs must be [n_envs, {obs_size}], got shape {obs.shape}")
+    n_read = params["obs_mean"].shape[-1]
+    return (obs[:, :n_read].astype(jnp.float32) - params["obs_mean"]) / params["obs_scale"]
+
+
+def _stateless_init(key: jax.Array, n_envs: int) -> jax.Array:
+    return jnp.zeros((n_envs,), jnp.float32)
+
+
+def gaussian_pilot(
+    net_params: Any, world: str, name: str = "gaussian", deterministic: bool = False
+) -> Pilot:
+    """A ``GaussianPolicy`` pilot (BC pilot, PPO drone expert): action =
+    clip(mean + std * eps, -1, 1), or clip(mean) when ``deterministic``."""
+    in_size, action_size, hidden = _net_sizes(net_params, "fc_mean", name)
+    mean, scale = _obs_input(world, in_size, name)
+    module = GaussianPolicy(action_size, hidden=hidden)
+    params = {"net": net_params, "obs_mean": mean, "obs_scale": scale}
+
+    def act(params, state, obs, key):
+        x = _normalised(params, obs, world, name)
+        mu, log_std = module.apply(params["net"], x)
+        action = mu if deterministic else gaussian_sample(key, mu, log_std)
+        return jnp.clip(action, -1.0, 1.0).astype(jnp.float32), state
+
+    return Pilot(params, _stateless_init, act, name, action_size)
+
+
+def tanh_pilot(net_params: Any, world: str = "lunar", name: str = "td3_expert") -> Pilot:
+    """A deterministic ``TanhPolicy`` pilot (the TD3 lunar expert)."""
+    in_size, action_size, hidden = _net_sizes(net_params, "linear", name)
+    mean, scale = _obs_input(world, in_size, name)
+    module = TanhPolicy(action_size, hidden=hidden)
+    params = {"net": net_params, "obs_mean": mean, "obs_scale": scale}
+
+    def act(params, state, obs, key):
+        x = _normalised(params, obs, world, name)
+        return jnp.clip(module.apply(params["net"], x), -1.0, 1.0).astype(jnp.float32), state
+
+    return Pilot(params, _stateless_init, act, name, action_size)
+
+
+def expert(world: str, net_params: Any) -> Pilot:
+    """The paper's expert for ``world``: the deterministic TD3 tanh policy (lunar,
+    ``TanhPolicy`` params) or the PPO Gaussian policy, sampled and clipped (drone)."""
+    if world == "lunar":
+        return tanh_pilot(net_params, "lunar", "lunar_expert")
+    if world == "drone":
+        return gaussian_pilot(net_params, "drone", "drone_expert")
+    raise ValueError(f"unknown world {world!r}; experts exist for lunar and drone")
+
+
+def laggy(base: Pilot, p_repeat: float = 0.8, action_size: int | None = None) -> Pilot:
+    """Repeats its previous action with probability ``p_repeat``, else takes ``base``'s.
+
+    The first action of an episode (after ``init`` or ``reset_done``) is always ``base``'s.
+    ``base`` acts every step (its own state, e.g. an imitation pilot's model index, keeps
+    evolving). State: ``{"base", "prev_action" [n, A], "has_prev" [n] bool}``.
+    """
+    size = action_size if action_size is not None else getattr(base, "action_size", None)
+    if size is None:
+        raise ValueError(f"laggy({base.name}): give action_size= (the base pilot does not say)")
+    params = {"base": base.params, "p_repeat": _probability("p_repeat", p_repeat)}
+
+    def init(key, n_envs):
+        return {
+            "base": base.init(key, n_envs),
+            "prev_action": jnp.zeros((n_envs, size), jnp.float32),
+            "has_prev": jnp.zeros((n_envs,), bool),
+        }
+
+    def act(params, state, obs, key):
+        key_base, key_repeat = jax.random.split(key)
+        base_action, base_state = base.act(params["base"], state["base"], obs, key_base)
+        u = jax.random.uniform(key_repeat, (obs.shape[0],))
+        repeat = state["has_prev"] & (u < params["p_repeat"])
+        action = jnp.where(repeat[:, None], state["prev_action"], base_action)
+        new_state = {"base": base_state, "prev_action": action, "has_prev": jnp.ones_like(repeat)}
+        return action, new_state
+
+    return Pilot(params, init, act, f"laggy({base.name})", size)
+
+
+def noisy(base: Pilot, p_noise: float = 0.5) -> Pilot:
+    """With probability ``p_noise`` a uniform random action in ``[-1, 1]^A``, else ``base``'s."""
+    params = {"base": base.params, "p_noise": _probability("p_noise", p_noise)}
+
+    def act(params, state, obs, key):
+        key_base, key_coin, key_noise = jax.random.split(key, 3)
+        base_action, base_state = base.act(params["base"], state, obs, key_base)
+        u = jax.random.uniform(key_coin, (obs.shape[0],))
+        noise = jax.random.uniform(key_noise, base_action.shape, jnp.float32, -1.0, 1.0)
+        action = jnp.where((u < params["p_noise"])[:, None], noise, base_action)
+        return action, base_state
+
+    return Pilot(params, base.init, act, f"noisy({base.name})", getattr(base, "action_size", None))
+
+
+def stack_params(trees: list[Any]) -> Any:
+    """Stack same-shaped params trees on a new leading axis (``[K, ...]`` leaves)."""
+    if not trees:
+        raise ValueError("stack_params: no models to stack")
+    shapes = [jax.tree.map(np.shape, t) for t in trees]
+    for i, s in enumerate(shapes[1:], 1):
+        if s != shapes[0]:
+            raise ValueError(f"stack_params: model {i} has shapes {s}, model 0 has {shapes[0]}")
+    return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x, jnp.float32) for x in xs]), *trees)
+
+
+def imitation(bc_params_stack: Any, p_switch: float = 0.001, world: str | None = None) -> Pilot:
+    """Imitation surrogate over ``K`` BC models (``GaussianPolicy`` params stacked on a
+    leading ``K`` axis, see :func:`stack_params`).
+
+    Every env flies one model, drawn uniformly at ``init`` (so also at every episode start
+    through ``reset_done``); before each step it switches, with probability ``p_switch``,
+    to a uniformly drawn model (possibly the same one). Action = clip(Gaussian sample).
+    ``world`` is inferred from the input size (9 lunar, 15 drone) unless given.
+    State: ``{"model": [n] int32}``.
+    """
+    in_size, action_size, hidden = _net_sizes(bc_params_stack, "fc_mean", "imitation")
+    n_models = bc_params_stack["params"]["fc1"]["kernel"].shape[0]
+    if bc_params_stack["params"]["fc1"]["kernel"].ndim != 3:
+        raise ValueError("imitation: params must be stacked on a leading model axis")
+    if world is None:
+        world = next((w for w, (_, _, k) in WORLD_SIZES.items() if k == in_size), None)
+        if world is None:
+            raise ValueError(f"imitation: BC models read {in_size} values; no world reads that")
+    mean, scale = _obs_input(world, in_size, "imitation")
+    module = GaussianPolicy(action_size, hidden=hidden)
+    params = {
+        "net": bc_params_stack,
+        "obs_mean": mean,
+        "obs_scale": scale,
+        "p_switch": _probability("p_switch", p_switch),
+    }
+
+    def init(key, n_envs):
+        return {"model": jax.random.randint(key, (n_envs,), 0, n_models, jnp.int32)}
+
+    def act(params, state, obs, key):
+        key_coin, key_pick, key_sample = jax.random.split(key, 3)
+        n = obs.shape[0]
+        switch = jax.random.uniform(key_coin, (n,)) < params["p_switch"]
+        drawn = jax.random.randint(key_pick, (n,), 0, n_models, jnp.int32)
+        model = jnp.where(switch, drawn, state["model"])
+        x = _normalised(params, obs, world, "imitation")
+        # All K models on all envs ([K, n, A]) then pick: K is small, and this avoids
+        # gathering a copy of the weights per env.
+        mu, log_std = jax.vmap(lambda p: module.apply(p, x))(params["net"])
+        pick = model[None, :, None]
+        mu = jnp.take_along_axis(mu, pick, axis=0)[0]
+        log_std = jnp.take_along_axis(log_std, pick, axis=0)[0]
+        action = jnp.clip(gaussian_sample(key_sample, mu, log_std), -1.0, 1.0)
+        return action.astype(jnp.float32), {"model": model}
+
+    return Pilot(params, init, act, f"imitation[{n_models}]", action_size)
+
+
+def reset_done(pilot: Any, pilot_state: Any, done: jax.Array, key: jax.Array) -> Any:
+    """Re-initialise (``pilot.init`` with ``key``) the envs where ``done[n]`` is set."""
+    done = jnp.asarray(done)
+    fresh = pilot.init(key, done.shape[0])
+
+    def pick(new, old):
+        mask = done.reshape(done.shape + (1,) * (old.ndim - 1)).astype(bool)
+        return jnp.where(mask, new, old)
+
+    return jax.tree.map(pick, fresh, pilot_state)
+
+
+# ----------------------------------------------------------------------------------------
+# Release loaders (the paper's .pt files or their converted .npz model files)
+
+
+def release_lunar_expert(path: str | os.PathLike) -> Pilot:
+    """The paper's TD3 lunar expert from ``lunar_lander_agent/ckpts/*.pt`` (or converted)."""
+    from rsajax.interop.rsa import load_lunar_expert
+
+    return expert("lunar", load_lunar_expert(path))
+
+
+def release_drone_expert(path: str | os.PathLike) -> Pilot:
+    """The paper's PPO drone expert from ``drone_reacher_agent/ckpts/*.pt`` (or converted)."""
+    from rsajax.interop.rsa import load_drone_expert
+
+    return expert("drone", load_drone_expert(path))
+
+
+def bc_model_files(folder: str | os.PathLike) -> dict[str, Path]:
+    """BC model files of a folder, by person: the release layout (``bc*/ckpts/<step>.pt``,
+    the latest step of each) or flat ``*.npz`` model files (converted, or from rsajax.bc)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: no such folder of BC models")
+    files: dict[str, Path] = {}
+    for sub in sorted(p for p in folder.iterdir() if (p / "ckpts").is_dir()):
+        ckpts = sorted((sub / "ckpts").glob("*.pt"), key=lambda p: (len(p.stem), p.stem))
+        if ckpts:
+            files[sub.name] = ckpts[-1]
+    for path in sorted(folder.glob("*.npz")):
+        files.setdefault(path.stem, path)
+    if not files:
+        raise FileNotFoundError(f"{folder}: no BC models (bc*/ckpts/*.pt or *.npz)")
+    return dict(sorted(files.items(), key=lambda kv: _natural_key(kv[0])))
+
+
+def _natural_key(name: str) -> tuple:
+    digits = "".join(c for c in name if c.isdigit())
+    return (name.rstrip("0123456789"), int(digits) if digits else -1, name)
+
+
+def release_bc_stack(folder: str | os.PathLike, world: str | None = None) -> Any:
+    """Load every BC model of ``folder`` (see :func:`bc_model_files`) and stack them for
+    :func:`imitation`: a ``{"params": ...}`` tree with a leading model axis."""
+    from rsajax.interop.rsa import CheckpointError, load_bc_pilot
+
+    files = bc_model_files(folder)
+    trees = [load_bc_pilot(path, world=world) for path in files.values()]
+    sizes = {t["params"]["fc1"]["kernel"].shape[0] for t in trees}
+    if len(sizes) != 1:
+        raise CheckpointError(f"{folder}: BC models of different worlds (input sizes {sizes})")
+    return stack_params(trees)
