@@ -3,7 +3,7 @@
 Use `rsajax.envs.make(name)`; see `core` for the interface every world follows.
 """
 
-from .core import OUTCOME_KEYS, BraxAdapter, State, World, autoreset_step
+from .core import OUTCOME_KEYS, State, World, autoreset_step, brax_env
 from .registry import make, names
 
-__all__ = ["OUTCOME_KEYS", "BraxAdapter", "State", "World", "autoreset_step", "make", "names"]
+__all__ = ["OUTCOME_KEYS", "State", "World", "autoreset_step", "brax_env", "make", "names"]

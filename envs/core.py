@@ -5,8 +5,10 @@ A world is a set of pure functions over `flax.struct.dataclass` pytrees:
     state = world.reset(key, params)            # one episode's first state
     state = world.step(state, action, params)   # one agent step (1/50 s)
 
-`state` is Brax's `State` (`brax.envs.base.State`), so Brax's wrappers and trainers
-accept the worlds through `BraxAdapter`. Its fields, for one env (vmap for a batch):
+`state` is a `State` with exactly the fields of Brax's `brax.envs.base.State`, so Brax's
+wrappers and trainers accept the worlds through `brax_env(world, params)`; it is defined
+here so that importing a world does not import Brax (and through it MuJoCo). Its fields,
+for one env (vmap for a batch):
 
     pipeline_state  the world's physical state (its own dataclass)
     obs             [observation_size] float32, the spec's layout (unnormalised)
@@ -35,12 +37,23 @@ from typing import Any, Protocol
 
 import jax
 import jax.numpy as jnp
-from brax.envs.base import Env as BraxEnv
-from brax.envs.base import State
+from flax import struct
 
-__all__ = ["State", "World", "autoreset_step", "BraxAdapter", "OUTCOME_KEYS"]
+__all__ = ["State", "World", "autoreset_step", "brax_env", "OUTCOME_KEYS"]
 
 OUTCOME_KEYS = ("success", "crash", "timeout")
+
+
+@struct.dataclass
+class State:
+    """One env's state, field for field Brax's `State` (see the module docstring)."""
+
+    pipeline_state: Any
+    obs: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    metrics: dict = struct.field(default_factory=dict)
+    info: dict = struct.field(default_factory=dict)
 
 
 class World(Protocol):
@@ -86,32 +99,34 @@ def autoreset_step(world: World, state: State, action: jax.Array, params: Any) -
     return stepped.replace(pipeline_state=merged_pipeline, obs=merged_obs, info=info)
 
 
-class BraxAdapter(BraxEnv):
-    """Binds a world to fixed params so Brax's wrappers and trainers can drive it.
+def brax_env(world: World, params: Any | None = None):
+    """Bind a world to fixed params as a `brax.envs.Env`, for Brax's wrappers and trainers.
 
-    Brax's `Env.reset(rng)` / `Env.step(state, action)` take no params; this class
-    closes over them. Brax's own auto-reset wrapper caches the first state; use
-    `autoreset_step` in this project's own loops instead.
+    Brax's `Env.reset(rng)` / `Env.step(state, action)` take no params; the returned
+    object closes over them. Brax's own auto-reset wrapper caches the first state; this
+    project's loops use `autoreset_step` instead. Brax is imported only here.
     """
+    from brax.envs.base import Env
 
-    def __init__(self, world: World, params: Any | None = None):
-        self._world = world
-        self._params = world.default_params() if params is None else params
+    bound = world.default_params() if params is None else params
 
-    def reset(self, rng: jax.Array) -> State:
-        return self._world.reset(rng, self._params)
+    class BraxAdapter(Env):
+        def reset(self, rng: jax.Array) -> State:
+            return world.reset(rng, bound)
 
-    def step(self, state: State, action: jax.Array) -> State:
-        return self._world.step(state, action, self._params)
+        def step(self, state: State, action: jax.Array) -> State:
+            return world.step(state, action, bound)
 
-    @property
-    def observation_size(self) -> int:
-        return self._world.observation_size
+        @property
+        def observation_size(self) -> int:
+            return world.observation_size
 
-    @property
-    def action_size(self) -> int:
-        return self._world.action_size
+        @property
+        def action_size(self) -> int:
+            return world.action_size
 
-    @property
-    def backend(self) -> str:
-        return "rsajax"
+        @property
+        def backend(self) -> str:
+            return "rsajax"
+
+    return BraxAdapter()
