@@ -12,6 +12,7 @@ _WORLDS: dict[str, tuple[str, str]] = {
     "lunar_reacher": ("lunar", "LUNAR_REACHER"),
     "drone_reacher": ("drone", "DRONE_REACHER"),
     "drone_stabilizer": ("drone", "DRONE_STABILIZER"),
+    "affine": ("affine", "AFFINE"),  # zero-cost linear test world (envs/affine.py)
 }
 
 

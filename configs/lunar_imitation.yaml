@@ -1,0 +1,23 @@
+# Copilot for Lunar Lander trained with the imitation surrogate pilot (spec-training.md).
+# The pilot is built on the paper's released models, read from pilot.release_dir.
+seed: 0
+total_steps: 100000000
+env:
+  name: lunar_lander_general
+  n_envs: 32
+  fuel_term: true
+pilot:
+  kind: imitation
+  source: release
+  release_dir: ../shared/rsa_release
+ppo:
+  rollout_steps: 1024
+  minibatch_size: 256
+  epochs: 4
+  warmup_steps: 100000
+lagrange:
+  method: lagrangian
+  init: 20.0
+  lr: 3e-3
+  threshold: -155
+  start_step: 2000000

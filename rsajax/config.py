@@ -1,0 +1,462 @@
+"""Training configuration: one frozen, typed dataclass tree with the paper's values.
+
+`TrainConfig` is everything `python -m rsajax.train` needs. Defaults are the paper's
+Lunar Lander settings (spec-training.md); the drone's differences are set by the
+presets in `configs/`. Loading goes YAML preset -> `--set key.sub=value` overrides ->
+`validate`, and every problem (unknown key, wrong type, out-of-range value, a
+minibatch that does not divide the rollout) raises `ConfigError` naming the key, before
+anything is compiled.
+
+The config is plain Python data (strings, numbers, tuples), hashable, so `make_train`
+may close over it; `to_dict` / `from_dict` round-trip it through YAML or JSON.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+import types
+import typing
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+__all__ = [
+    "ConfigError",
+    "EnvConfig",
+    "PilotConfig",
+    "PPOConfig",
+    "LagrangeConfig",
+    "LogConfig",
+    "TrainConfig",
+    "from_dict",
+    "to_dict",
+    "load",
+    "apply_overrides",
+    "validate",
+    "save",
+    "derived",
+]
+
+
+class ConfigError(ValueError):
+    """A configuration problem; the message names the offending key."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """The world the copilot is trained in."""
+
+    name: str = "lunar_lander_general"
+    """Registered world name (`rsajax.envs.names()`); the goal-agnostic variant, R_general."""
+    n_envs: int = 32
+    """Parallel environments per rollout (paper: 32 lunar, 64 drone)."""
+    fuel_term: bool = True
+    """Add the lunar fuel term min(0, 0.3*(m_applied-m_pilot) + 0.03*(s_applied-s_pilot))
+    to the copilot's reward (lunar worlds only)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PilotConfig:
+    """The surrogate pilot the copilot is trained with (see rsajax/pilots.py)."""
+
+    kind: str = "noisy"
+    """Surrogate: "expert", "laggy", "noisy", "imitation", or "zero" (always acts 0)."""
+    source: str = "release"
+    """Where the expert / BC models come from: "release" (the paper's .pt files under
+    `release_dir`) or "scripted" (the project's built-in pilot, no files needed)."""
+    release_dir: str = "../shared/rsa_release"
+    """Folder of the paper's release; relative paths are tried from the working
+    directory, then from the repository root."""
+    p_repeat: float = 0.8
+    """Laggy pilot: probability of repeating the previous action."""
+    p_noise: float = 0.5
+    """Noisy pilot: probability of a uniform random action instead of the expert's."""
+    p_switch: float = 0.001
+    """Imitation pilot: per-step probability of switching to another BC model."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """Residual PPO settings (spec-training.md, lunar values; drone in the presets)."""
+
+    rollout_steps: int = 1024
+    """Steps per env per rollout (the batch is n_envs * rollout_steps)."""
+    minibatch_size: int = 256
+    """Transitions per gradient step (paper: 256 lunar, 512 drone); must divide the batch."""
+    epochs: int = 4
+    """Passes over each rollout."""
+    gamma: float = 0.99
+    """Discount."""
+    gae_lambda: float = 0.95
+    """GAE lambda."""
+    clip: float = 0.2
+    """PPO ratio clip; the value loss is clipped by the same amount."""
+    ent_coef: float = 0.01
+    """Entropy bonus coefficient inside L_PPO."""
+    vf_coef: float = 0.5
+    """Value-loss coefficient inside L_PPO."""
+    max_grad_norm: float = 0.5
+    """Global gradient-norm clip of the copilot's (policy + value) gradient."""
+    lr: float = 1e-3
+    """Adam learning rate of the copilot."""
+    adam_eps: float = 1e-5
+    """Adam epsilon (copilot and lambda)."""
+    lr_decay_factor: float = 0.316
+    """Both learning rates are multiplied by this every `lr_decay_every` env steps."""
+    lr_decay_every: int = 20_000_000
+    """Env steps between learning-rate decays."""
+    warmup_steps: int = 100_000
+    """First env steps with the residual fixed at 0 (mean, no sampling); only the value
+    trains (paper: 100K lunar, 500K drone)."""
+    huber_delta: float = 1.0
+    """Huber (smooth L1) threshold of the residual penalty (torch's default 1)."""
+    hidden: tuple[int, ...] = (128, 128)
+    """Hidden layer widths of the copilot's policy and value MLPs."""
+    normalize_advantages: bool = True
+    """Normalise advantages over the whole rollout (paper: yes)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class LagrangeConfig:
+    """The Lagrange multiplier that trades the residual penalty against the constraint."""
+
+    method: str = "lagrangian"
+    """"lagrangian" (softplus parameter trained by Adam, the paper), "pid" (Stooke et
+    al. 2020 PID Lagrangian) or "fixed" (lambda stays at `init`)."""
+    init: float = 20.0
+    """Initial lambda (paper: 20 lunar, 10 drone); the parameter is stored as this value
+    itself when >= 10, else as its inverse softplus."""
+    lr: float = 1e-3
+    """Adam learning rate of the lambda parameter (paper: 3e-3 BC pilots, 1e-3 laggy/noisy)."""
+    threshold: float = -50.0
+    """Constraint d on the per-episode return of the copilot's reward (paper: -155 BC,
+    -40 laggy, -50 noisy; drone -0.875)."""
+    start_step: int = 2_000_000
+    """Lambda is frozen until this many env steps (paper: 2M lunar, 5M drone)."""
+    pid_kp: float = 1.0
+    """PID method: proportional gain on the per-step constraint violation."""
+    pid_ki: float = 0.1
+    """PID method: integral gain (the integral starts at init / pid_ki)."""
+    pid_kd: float = 0.0
+    """PID method: derivative gain (on increases of the violation only)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class LogConfig:
+    """What the driver does between jitted chunks."""
+
+    updates_per_chunk: int = 4
+    """PPO updates (rollout + optimisation) per jitted chunk; the driver logs after each."""
+    checkpoint_every_chunks: int = 5
+    """Save a checkpoint every this many chunks (and at the end, on SIGINT)."""
+    keep_checkpoints: int = 3
+    """Checkpoints kept on disk (oldest are deleted)."""
+    tensorboard: bool = True
+    """Write TensorBoard event files into the run folder."""
+    progress: bool = True
+    """Print a progress line after every chunk."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Everything one training run needs."""
+
+    seed: int = 0
+    """Seed of the run's key (the key then lives in the train state)."""
+    total_steps: int = 100_000_000
+    """Env steps to train for (rounded up to whole updates)."""
+    env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
+    """The training world."""
+    pilot: PilotConfig = dataclasses.field(default_factory=PilotConfig)
+    """The surrogate pilot."""
+    ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
+    """PPO settings."""
+    lagrange: LagrangeConfig = dataclasses.field(default_factory=LagrangeConfig)
+    """Lagrange multiplier settings."""
+    log: LogConfig = dataclasses.field(default_factory=LogConfig)
+    """Driver settings (logging, checkpoints)."""
+
+
+# ----------------------------------------------------------------------------- dict I/O
+
+
+def _field_types(cls) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+_NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)[eE][+-]?\d+$")
+
+
+def _convert(value: Any, annotation: Any, key: str) -> Any:
+    """Check `value` against a field annotation; return it in the field's Python type."""
+    if dataclasses.is_dataclass(annotation):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}: expected a mapping, got {type(value).__name__}")
+        return _from_dict(annotation, value, key + ".")
+    origin = typing.get_origin(annotation)
+    if origin is tuple:
+        (item_type, _ellipsis) = typing.get_args(annotation)
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{key}: expected a list, got {type(value).__name__}")
+        return tuple(_convert(v, item_type, f"{key}[{i}]") for i, v in enumerate(value))
+    if annotation in (int, float) and isinstance(value, str) and _NUMBER.match(value.strip()):
+        value = float(value)  # PyYAML (YAML 1.1) reads 1e-3 (no dot) as a string
+    if annotation is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true/false, got {value!r}")
+        return value
+    if annotation is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and value.is_integer() and abs(value) < 2**53:
+                return int(value)  # 1e6 in YAML reads as a float; accept whole numbers
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        return value
+    if annotation is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        return float(value)
+    if annotation is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return value
+    raise ConfigError(f"{key}: unsupported field type {annotation}")  # pragma: no cover
+
+
+def _from_dict(cls, data: dict, prefix: str = ""):
+    hints = _field_types(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    for k in data:
+        if k not in names:
+            raise ConfigError(
+                f"{prefix}{k}: unknown key; {cls.__name__} has {', '.join(sorted(names))}"
+            )
+    kwargs = {k: _convert(v, hints[k], prefix + k) for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def from_dict(data: dict) -> TrainConfig:
+    """Build a validated `TrainConfig` from nested plain data (missing keys: defaults)."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"config: expected a mapping at the top level, got {type(data).__name__}")
+    config = _from_dict(TrainConfig, data)
+    validate(config)
+    return config
+
+
+def to_dict(config) -> dict:
+    """Nested plain data (tuples as lists) that `from_dict` reads back to an equal config."""
+
+    def plain(v):
+        if dataclasses.is_dataclass(v):
+            return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        if isinstance(v, tuple):
+            return [plain(x) for x in v]
+        return v
+
+    return plain(config)
+
+
+def _parse_scalar(text: str) -> Any:
+    """`--set` values are YAML scalars: 1e-3, 32, true, "noisy", [64, 64]."""
+    try:
+        value = yaml.safe_load(text)
+    except yaml.YAMLError:
+        return text
+    return text if value is None else value
+
+
+def apply_overrides(data: dict, overrides: list[str]) -> dict:
+    """Apply `key.sub=value` strings to nested plain data (a new dict is returned)."""
+    data = json.loads(json.dumps(data))  # deep copy of plain data
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected key.sub=value")
+        key, text = item.split("=", 1)
+        key = key.strip()
+        parts = key.split(".")
+        node = data
+        cls = TrainConfig
+        for depth, part in enumerate(parts):
+            names = {f.name: f for f in dataclasses.fields(cls)}
+            if part not in names:
+                where = ".".join(parts[:depth]) or "the top level"
+                raise ConfigError(
+                    f"{key}: unknown key {part!r} in {where}; known: {', '.join(sorted(names))}"
+                )
+            sub_type = _field_types(cls)[part]
+            if depth < len(parts) - 1:
+                if not dataclasses.is_dataclass(sub_type):
+                    raise ConfigError(f"{key}: {'.'.join(parts[: depth + 1])} is not a section")
+                node = node.setdefault(part, {})
+                if not isinstance(node, dict):
+                    raise ConfigError(f"{key}: {'.'.join(parts[: depth + 1])} is not a mapping")
+                cls = sub_type
+            else:
+                if dataclasses.is_dataclass(sub_type):
+                    raise ConfigError(f"{key}: is a section; set one of its keys")
+                node[part] = _parse_scalar(text)
+    return data
+
+
+def load(
+    path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()
+) -> TrainConfig:
+    """Read a YAML preset (or the defaults when `path` is None), apply overrides, validate."""
+    data: dict = {}
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"config file {path}: not found")
+        try:
+            loaded = yaml.safe_load(path.read_text())
+        except yaml.YAMLError as err:
+            raise ConfigError(f"config file {path}: not valid YAML ({err})") from err
+        if loaded is None:
+            loaded = {}
+        if not isinstance(loaded, dict):
+            raise ConfigError(f"config file {path}: expected a mapping at the top level")
+        data = loaded
+    data = apply_overrides(data, list(overrides))
+    return from_dict(data)
+
+
+def save(config: TrainConfig, path: str | Path) -> None:
+    """Write the resolved config as YAML (`.yaml`/`.yml`) or JSON (anything else)."""
+    path = Path(path)
+    data = to_dict(config)
+    if path.suffix in (".yaml", ".yml"):
+        path.write_text(yaml.safe_dump(data, sort_keys=False))
+    else:
+        path.write_text(json.dumps(data, indent=2) + "\n")
+
+
+# ----------------------------------------------------------------------------- validation
+
+PILOT_KINDS = ("expert", "laggy", "noisy", "imitation", "zero")
+PILOT_SOURCES = ("release", "scripted")
+LAGRANGE_METHODS = ("lagrangian", "pid", "fixed")
+
+
+def _require(ok: bool, key: str, message: str) -> None:
+    if not ok:
+        raise ConfigError(f"{key}: {message}")
+
+
+def _finite(x: float) -> bool:
+    return math.isfinite(x)
+
+
+def validate(config: TrainConfig) -> None:
+    """Raise `ConfigError` naming the first bad key; pure checks, no files touched."""
+    c = config
+    _require(c.seed >= 0, "seed", f"must be >= 0, got {c.seed}")
+    _require(c.total_steps > 0, "total_steps", f"must be > 0, got {c.total_steps}")
+
+    e = c.env
+    from rsajax.envs import names as world_names  # light: the registry imports no world
+
+    _require(
+        e.name in world_names(), "env.name", f"unknown world {e.name!r}; known: {world_names()}"
+    )
+    _require(e.n_envs >= 1, "env.n_envs", f"must be >= 1, got {e.n_envs}")
+    _require(
+        not e.fuel_term or e.name.startswith("lunar"),
+        "env.fuel_term",
+        f"the fuel term needs a lunar world's engine powers; {e.name!r} has none (set false)",
+    )
+
+    p = c.pilot
+    _require(p.kind in PILOT_KINDS, "pilot.kind", f"must be one of {PILOT_KINDS}, got {p.kind!r}")
+    _require(
+        p.source in PILOT_SOURCES,
+        "pilot.source",
+        f"must be one of {PILOT_SOURCES}, got {p.source!r}",
+    )
+    for name in ("p_repeat", "p_noise", "p_switch"):
+        v = getattr(p, name)
+        _require(0.0 <= v <= 1.0, f"pilot.{name}", f"must be a probability in [0, 1], got {v}")
+
+    o = c.ppo
+    _require(o.rollout_steps >= 1, "ppo.rollout_steps", f"must be >= 1, got {o.rollout_steps}")
+    _require(o.minibatch_size >= 1, "ppo.minibatch_size", f"must be >= 1, got {o.minibatch_size}")
+    batch = e.n_envs * o.rollout_steps
+    _require(
+        batch % o.minibatch_size == 0,
+        "ppo.minibatch_size",
+        f"{o.minibatch_size} does not divide the batch env.n_envs * ppo.rollout_steps = "
+        f"{e.n_envs} * {o.rollout_steps} = {batch}",
+    )
+    _require(o.epochs >= 1, "ppo.epochs", f"must be >= 1, got {o.epochs}")
+    for name in ("gamma", "gae_lambda"):
+        v = getattr(o, name)
+        _require(0.0 <= v <= 1.0, f"ppo.{name}", f"must be in [0, 1], got {v}")
+    _require(0.0 < o.clip < 1.0 or o.clip == 0.0, "ppo.clip", f"must be in [0, 1), got {o.clip}")
+    for name in ("ent_coef", "vf_coef", "huber_delta"):
+        v = getattr(o, name)
+        _require(_finite(v) and v >= 0.0, f"ppo.{name}", f"must be >= 0, got {v}")
+    _require(_finite(o.huber_delta) and o.huber_delta > 0, "ppo.huber_delta", "must be > 0")
+    _require(
+        _finite(o.max_grad_norm) and o.max_grad_norm > 0,
+        "ppo.max_grad_norm",
+        f"must be > 0, got {o.max_grad_norm}",
+    )
+    _require(_finite(o.lr) and o.lr > 0, "ppo.lr", f"must be > 0, got {o.lr}")
+    _require(
+        _finite(o.adam_eps) and o.adam_eps > 0, "ppo.adam_eps", f"must be > 0, got {o.adam_eps}"
+    )
+    _require(
+        0.0 < o.lr_decay_factor <= 1.0,
+        "ppo.lr_decay_factor",
+        f"must be in (0, 1], got {o.lr_decay_factor}",
+    )
+    _require(o.lr_decay_every >= 1, "ppo.lr_decay_every", f"must be >= 1, got {o.lr_decay_every}")
+    _require(o.warmup_steps >= 0, "ppo.warmup_steps", f"must be >= 0, got {o.warmup_steps}")
+    _require(len(o.hidden) >= 1, "ppo.hidden", "needs at least one layer")
+    for i, h in enumerate(o.hidden):
+        _require(h >= 1, f"ppo.hidden[{i}]", f"must be >= 1, got {h}")
+
+    g = c.lagrange
+    _require(
+        g.method in LAGRANGE_METHODS,
+        "lagrange.method",
+        f"must be one of {LAGRANGE_METHODS}, got {g.method!r}",
+    )
+    _require(_finite(g.init) and g.init > 0, "lagrange.init", f"must be > 0, got {g.init}")
+    _require(_finite(g.lr) and g.lr > 0, "lagrange.lr", f"must be > 0, got {g.lr}")
+    _require(_finite(g.threshold), "lagrange.threshold", f"must be finite, got {g.threshold}")
+    _require(g.start_step >= 0, "lagrange.start_step", f"must be >= 0, got {g.start_step}")
+    for name in ("pid_kp", "pid_ki", "pid_kd"):
+        v = getattr(g, name)
+        _require(_finite(v) and v >= 0, f"lagrange.{name}", f"must be >= 0, got {v}")
+    _require(g.method != "pid" or g.pid_ki > 0, "lagrange.pid_ki", "must be > 0 for the pid method")
+
+    lg = c.log
+    _require(
+        lg.updates_per_chunk >= 1,
+        "log.updates_per_chunk",
+        f"must be >= 1, got {lg.updates_per_chunk}",
+    )
+    _require(
+        lg.checkpoint_every_chunks >= 1,
+        "log.checkpoint_every_chunks",
+        f"must be >= 1, got {lg.checkpoint_every_chunks}",
+    )
+    _require(
+        lg.keep_checkpoints >= 1, "log.keep_checkpoints", f"must be >= 1, got {lg.keep_checkpoints}"
+    )
+
+
+def derived(config: TrainConfig) -> types.SimpleNamespace:
+    """Quantities that follow from the config: batch size, updates, minibatches."""
+    batch = config.env.n_envs * config.ppo.rollout_steps
+    n_updates = -(-config.total_steps // batch)
+    return types.SimpleNamespace(
+        batch_size=batch,
+        n_updates=n_updates,
+        n_minibatches=batch // config.ppo.minibatch_size,
+        total_steps=n_updates * batch,
+    )
