@@ -1,0 +1,251 @@
+"""Training checkpoints: orbax-saved train state + resolved config + versions + commit.
+
+Layout of a run folder's checkpoints:
+
+    checkpoints/
+      update_00000040/          one checkpoint (a folder, renamed into place when complete)
+        state/                  orbax StandardCheckpointHandler output: the state's leaves
+        meta.json               config, update, env steps, versions, git commit, leaf
+                                shapes/dtypes and a SHA-256 of every leaf's bytes
+        config.yaml             the resolved config (human readable copy)
+      LATEST                    name of the last good checkpoint (replaced atomically)
+
+A checkpoint is written under a temporary name and renamed when complete, then LATEST
+is replaced (os.replace), so a crash mid-save leaves the previous one in force.
+`restore` refuses (CheckpointError, nothing deleted or rewritten) a checkpoint whose
+leaves do not match their recorded digest (corrupt), whose structure differs from the
+state the current config builds, or whose config differs from the current one in
+anything but the keys a resumed run may change (total_steps, log.*).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import shutil
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from rsajax import config as config_lib
+
+__all__ = [
+    "CheckpointError",
+    "RESUMABLE_KEYS",
+    "save",
+    "restore",
+    "latest",
+    "list_checkpoints",
+    "versions",
+    "git_commit",
+]
+
+LATEST = "LATEST"
+PREFIX = "update_"
+# keys a resumed run may change without changing what is being trained
+RESUMABLE_KEYS = ("total_steps", "log")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be used; the message names the folder and the reason."""
+
+
+def versions() -> dict[str, str]:
+    """Versions of the packages a checkpoint's numbers depend on."""
+    import importlib.metadata as md
+
+    out = {"python": platform.python_version()}
+    for name in ("rsajax", "jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "numpy", "brax"):
+        try:
+            out[name] = md.version(name)
+        except md.PackageNotFoundError:
+            out[name] = "absent"
+    return out
+
+
+def git_commit() -> str | None:
+    """HEAD of the repository this package runs from, '+dirty' if it has changes; or None."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout.strip()
+        status = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head + ("+dirty" if status else "")
+
+
+def _leaf_table(state: Any) -> tuple[list[np.ndarray], list[dict]]:
+    leaves = [np.asarray(x) for x in jax.tree.leaves(state)]
+    table = [{"shape": list(x.shape), "dtype": str(x.dtype)} for x in leaves]
+    return leaves, table
+
+
+def _digest(leaves: list[np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for x in leaves:
+        h.update(str(x.dtype).encode())
+        h.update(str(x.shape).encode())
+        h.update(np.ascontiguousarray(x).tobytes())
+    return h.hexdigest()
+
+
+def _as_tree(leaves: list[np.ndarray]) -> dict:
+    # orbax wants named leaves; zero-padded names keep their order
+    return {f"leaf_{i:05d}": x for i, x in enumerate(leaves)}
+
+
+def _checkpointer():
+    import orbax.checkpoint as ocp
+
+    return ocp, ocp.Checkpointer(ocp.StandardCheckpointHandler())
+
+
+def list_checkpoints(ckpt_dir: str | Path) -> list[Path]:
+    """Complete checkpoints (oldest first) in a checkpoints folder."""
+    ckpt_dir = Path(ckpt_dir)
+    if not ckpt_dir.is_dir():
+        return []
+    found = [p for p in ckpt_dir.iterdir() if p.is_dir() and p.name.startswith(PREFIX)]
+    found = [p for p in found if "." not in p.name and (p / "meta.json").is_file()]
+    return sorted(found, key=lambda p: p.name)
+
+
+def latest(ckpt_dir: str | Path) -> Path | None:
+    """The checkpoint LATEST points at, or None when there is none."""
+    ckpt_dir = Path(ckpt_dir)
+    pointer = ckpt_dir / LATEST
+    if not pointer.is_file():
+        return None
+    name = pointer.read_text().strip()
+    path = ckpt_dir / name
+    if not path.is_dir():
+        raise CheckpointError(f"{pointer}: points at {name!r}, which does not exist")
+    return path
+
+
+def save(
+    ckpt_dir: str | Path,
+    state: Any,
+    config: config_lib.TrainConfig,
+    update: int,
+    env_steps: int,
+    extra: dict | None = None,
+    keep: int = 3,
+) -> Path:
+    """Write one checkpoint atomically, point LATEST at it, keep the newest `keep`."""
+    ckpt_dir = Path(ckpt_dir).resolve()  # orbax wants absolute paths
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    name = f"{PREFIX}{int(update):08d}"
+    final = ckpt_dir / name
+    tmp = ckpt_dir / f"{name}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    leaves, table = _leaf_table(state)
+    ocp, checkpointer = _checkpointer()
+    checkpointer.save(tmp / "state", args=ocp.args.StandardSave(_as_tree(leaves)))
+    meta = {
+        "format": "rsajax-train-checkpoint",
+        "version": 1,
+        "update": int(update),
+        "env_steps": int(env_steps),
+        "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "config": config_lib.to_dict(config),
+        "versions": versions(),
+        "git_commit": git_commit(),
+        "leaves": table,
+        "sha256": _digest(leaves),
+        "extra": extra or {},
+    }
+    (tmp / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
+    config_lib.save(config, tmp / "config.yaml")
+    if final.exists():  # re-saving the same update (e.g. SIGINT right after a save)
+        shutil.rmtree(final)
+    os.rename(tmp, final)
+    pointer_tmp = ckpt_dir / f"{LATEST}.tmp-{os.getpid()}"
+    pointer_tmp.write_text(name + "\n")
+    os.replace(pointer_tmp, ckpt_dir / LATEST)
+    for old in list_checkpoints(ckpt_dir)[:-keep]:
+        if old.name != name:
+            shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def _config_differences(saved: dict, current: dict, prefix: str = "") -> list[str]:
+    diffs = []
+    for key in sorted(set(saved) | set(current)):
+        path = prefix + key
+        if not prefix and key in RESUMABLE_KEYS:
+            continue
+        a, b = saved.get(key, "<absent>"), current.get(key, "<absent>")
+        if isinstance(a, dict) and isinstance(b, dict):
+            diffs += _config_differences(a, b, path + ".")
+        elif a != b:
+            diffs.append(f"{path}: checkpoint {a!r}, now {b!r}")
+    return diffs
+
+
+def read_meta(path: str | Path) -> dict:
+    """The meta.json of a checkpoint folder (CheckpointError when unreadable)."""
+    path = Path(path)
+    meta_path = path / "meta.json"
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, ValueError) as err:
+        raise CheckpointError(f"checkpoint {path}: meta.json unreadable ({err})") from err
+    if meta.get("format") != "rsajax-train-checkpoint":
+        raise CheckpointError(f"checkpoint {path}: not an rsajax training checkpoint")
+    return meta
+
+
+def restore(path: str | Path, template: Any, config: config_lib.TrainConfig) -> tuple[Any, dict]:
+    """Load a checkpoint into the structure of `template` (a state, or its
+    `jax.eval_shape`, built by the current config); refuse corrupt or mismatched ones.
+    Returns (state, meta)."""
+    path = Path(path).resolve()
+    meta = read_meta(path)
+    diffs = _config_differences(meta.get("config", {}), config_lib.to_dict(config))
+    if diffs:
+        raise CheckpointError(
+            f"checkpoint {path} was trained with another config (only total_steps and log.* "
+            "may change on resume):\n  " + "\n  ".join(diffs)
+        )
+    template_leaves, treedef = jax.tree.flatten(template)  # arrays or ShapeDtypeStructs
+    table = [{"shape": list(x.shape), "dtype": str(np.dtype(x.dtype))} for x in template_leaves]
+    if table != meta.get("leaves"):
+        raise CheckpointError(
+            f"checkpoint {path}: its state has another structure than this code builds "
+            f"({len(meta.get('leaves', []))} leaves saved, {len(table)} expected, or "
+            "shapes/dtypes differ)"
+        )
+    ocp, checkpointer = _checkpointer()
+    abstract = _as_tree(
+        [jax.ShapeDtypeStruct(tuple(t["shape"]), np.dtype(t["dtype"])) for t in table]
+    )
+    try:
+        restored = checkpointer.restore(path / "state", args=ocp.args.StandardRestore(abstract))
+    except Exception as err:  # orbax/tensorstore raise many types for damaged files
+        raise CheckpointError(f"checkpoint {path}: state unreadable ({err})") from err
+    leaves = [np.asarray(restored[f"leaf_{i:05d}"]) for i in range(len(table))]
+    if _digest(leaves) != meta.get("sha256"):
+        raise CheckpointError(f"checkpoint {path}: state does not match its SHA-256 (corrupt)")
+    state = jax.tree.unflatten(treedef, [jax.numpy.asarray(x) for x in leaves])
+    return state, meta

@@ -1,0 +1,301 @@
+"""`python -m rsajax.train`: train a copilot with constrained residual PPO.
+
+    python -m rsajax.train --config configs/lunar_default.yaml --run-dir runs/demo \\
+        [--set total_steps=1000000 --set ppo.lr=3e-4] [--resume]
+
+The driver runs jitted chunks of `log.updates_per_chunk` updates (rsajax.crppo) and,
+between chunks, prints a progress line, appends one JSON line per update to
+`metrics.jsonl`, writes TensorBoard events (`tb/`) and, every
+`log.checkpoint_every_chunks` chunks and at the end, a checkpoint (rsajax.checkpoint).
+The run folder also holds `config.yaml`, the resolved config.
+
+- `--resume` continues from the last good checkpoint; the key lives in the train state,
+  so the result equals the run that never stopped. Metric lines written after that
+  checkpoint are dropped first.
+- A non-finite loss stops the run with exit code 3, naming the update and the metric;
+  the last good checkpoint is kept (nothing is saved from the bad chunk).
+- SIGINT (Ctrl-C) finishes the running chunk, saves a checkpoint and exits with 130.
+- Config problems exit with code 2 before anything is compiled.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rsajax import config as config_lib
+
+__all__ = ["main", "run", "format_progress", "TrainingStopped"]
+
+LOSS_METRICS = ("loss", "surrogate_loss", "value_loss", "entropy", "penalty", "lambda_loss")
+
+
+class TrainingStopped(RuntimeError):
+    """Training stopped on a non-finite loss (the message names update and metric)."""
+
+
+def format_duration(seconds: float) -> str:
+    if not math.isfinite(seconds) or seconds < 0:
+        return "?"
+    seconds = int(seconds)
+    h, rem = divmod(seconds, 3600)
+    m, s = divmod(rem, 60)
+    return f"{h:d}:{m:02d}:{s:02d}" if h else f"{m:d}:{s:02d}"
+
+
+def format_progress(row: dict, total_steps: int, steps_per_s: float | None) -> str:
+    """One progress line from the last update's metrics."""
+    steps = int(row["env_steps"])
+    frac = steps / total_steps if total_steps else 1.0
+    width = 20
+    filled = int(round(width * min(frac, 1.0)))
+    bar = "#" * filled + "." * (width - filled)
+    rate = "?" if not steps_per_s else f"{steps_per_s:,.0f}"
+    eta = (total_steps - steps) / steps_per_s if steps_per_s else float("nan")
+    episodes = int(row["episodes"])
+    ret = f"{row['episode_return']:8.2f}" if episodes else "       -"
+    rates = (
+        f"succ {row['success_rate']:.2f} crash {row['crash_rate']:.2f}"
+        if episodes
+        else "succ    - crash    -"
+    )
+    phase = " warm-up" if row["warmup"] else ""
+    return (
+        f"[{bar}] {steps:>11,d}/{total_steps:,d} {rate:>8} steps/s ETA {format_duration(eta):>8}"
+        f" | ret {ret} margin {row['constraint_margin']:+.4f} lambda {row['lambda']:7.3f}"
+        f" |a_r| {row['residual_norm']:.3f} {rates}{phase}"
+    )
+
+
+def _first_nonfinite(metrics: dict[str, np.ndarray]) -> tuple[int, str] | None:
+    names = list(LOSS_METRICS) + ["lambda", "grad_norm"]
+    n = len(metrics["update"])
+    for i in range(n):
+        for name in names:
+            if not np.isfinite(metrics[name][i]):
+                return int(metrics["update"][i]), name
+    return None
+
+
+def _rows(metrics: dict[str, np.ndarray], wall: float) -> list[dict]:
+    n = len(metrics["update"])
+    rows = []
+    for i in range(n):
+        row = {}
+        for k, v in metrics.items():
+            x = v[i].item()
+            if k in ("update", "env_steps", "episodes"):
+                x = int(x)
+            row[k] = x
+        row["wall_s"] = round(wall, 3)
+        rows.append(row)
+    return rows
+
+
+def _truncate_metrics(path: Path, last_update: int) -> None:
+    """Drop metric lines written after the checkpoint a resumed run continues from."""
+    if not path.is_file():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            if json.loads(line)["update"] <= last_update:
+                kept.append(line)
+        except (ValueError, KeyError):
+            continue
+    tmp = path.with_suffix(".jsonl.tmp")
+    tmp.write_text("".join(x + "\n" for x in kept))
+    tmp.replace(path)
+
+
+def run(
+    config: config_lib.TrainConfig,
+    run_dir: str | Path,
+    resume: bool = False,
+    max_chunks: int | None = None,
+    out=None,
+):
+    """Train (or resume) into `run_dir`. Returns (final train state, exit code).
+
+    `max_chunks` stops after that many chunks this call (tests use it to simulate a stop).
+    """
+    import jax
+
+    from rsajax import checkpoint as ckpt
+
+    out = sys.stdout if out is None else out
+    from rsajax import crppo
+
+    run_dir = Path(run_dir)
+    ckpt_dir = run_dir / "checkpoints"
+    metrics_path = run_dir / "metrics.jsonl"
+    if not resume and ckpt.list_checkpoints(ckpt_dir):
+        raise ckpt.CheckpointError(
+            f"{run_dir} already holds checkpoints; pass --resume to continue it or choose "
+            "another --run-dir"
+        )
+    if resume and ckpt.latest(ckpt_dir) is None:
+        raise ckpt.CheckpointError(f"--resume: no checkpoint in {ckpt_dir}")
+
+    d = config_lib.derived(config)
+    trainer = crppo.make_trainer(config)  # builds pilot (reads model files) before compiling
+    key = jax.random.PRNGKey(config.seed)
+    if resume:
+        path = ckpt.latest(ckpt_dir)
+        state, meta = ckpt.restore(path, jax.eval_shape(trainer.init, key), config)
+        _truncate_metrics(metrics_path, meta["update"])
+        print(
+            f"resumed from {path} (update {meta['update']}, {meta['env_steps']:,d} steps)", file=out
+        )
+    else:
+        state = trainer.init(key)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    config_lib.save(config, run_dir / "config.yaml")
+
+    writer = None
+    if config.log.tensorboard:
+        from tensorboardX import SummaryWriter
+
+        writer = SummaryWriter(str(run_dir / "tb"))
+
+    interrupted = {"flag": False}
+
+    def on_sigint(signum, frame):
+        if interrupted["flag"]:
+            raise KeyboardInterrupt
+        interrupted["flag"] = True
+        print("\nSIGINT: finishing this chunk, then saving a checkpoint", file=out, flush=True)
+
+    previous_handler = None
+    try:
+        previous_handler = signal.signal(signal.SIGINT, on_sigint)
+    except ValueError:  # not the main thread
+        previous_handler = None
+
+    def save_checkpoint(state):
+        update = int(state.update)
+        return ckpt.save(
+            ckpt_dir,
+            jax.device_get(state),
+            config,
+            update,
+            int(state.env_steps),
+            keep=config.log.keep_checkpoints,
+        )
+
+    exit_code = 0
+    chunks = 0
+    steps_timed, seconds_timed = 0, 0.0
+    start_wall = time.time()
+    try:
+        while int(state.update) < trainer.n_updates:
+            if max_chunks is not None and chunks >= max_chunks:
+                break
+            n = min(config.log.updates_per_chunk, trainer.n_updates - int(state.update))
+            t0 = time.time()
+            new_state, metrics = trainer.run_chunk(state, n)
+            metrics = {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
+            elapsed = time.time() - t0
+            if chunks > 0:  # the first chunk compiles; keep it out of the rate
+                steps_timed += n * d.batch_size
+                seconds_timed += elapsed
+            bad = _first_nonfinite(metrics)
+            if bad is not None:
+                update, name = bad
+                last = ckpt.latest(ckpt_dir)
+                raise TrainingStopped(
+                    f"non-finite {name} at update {update} (env step {update * d.batch_size:,d});"
+                    f" stopping. Last good checkpoint: {last if last else 'none'}"
+                )
+            state = new_state
+            chunks += 1
+            rows = _rows(metrics, time.time() - start_wall)
+            with metrics_path.open("a") as f:
+                for row in rows:
+                    f.write(json.dumps(row) + "\n")
+            if writer is not None:
+                for row in rows:
+                    for k, v in row.items():
+                        if k not in ("update", "env_steps", "wall_s"):
+                            writer.add_scalar(f"train/{k}", v, row["env_steps"])
+                writer.flush()
+            if config.log.progress:
+                rate = steps_timed / seconds_timed if seconds_timed > 0 else None
+                print(format_progress(rows[-1], d.total_steps, rate), file=out, flush=True)
+            finished = int(state.update) >= trainer.n_updates
+            if interrupted["flag"] or finished or chunks % config.log.checkpoint_every_chunks == 0:
+                path = save_checkpoint(state)
+                if interrupted["flag"]:
+                    print(f"saved {path}; continue with --resume", file=out, flush=True)
+                    exit_code = 130
+                    break
+    except TrainingStopped as err:
+        print(f"error: {err}", file=sys.stderr, flush=True)
+        exit_code = 3
+    finally:
+        if writer is not None:
+            writer.close()
+        if previous_handler is not None:
+            signal.signal(signal.SIGINT, previous_handler)
+    if exit_code == 0 and seconds_timed > 0:
+        print(
+            f"done: {int(state.env_steps):,d} steps; {steps_timed / seconds_timed:,.0f} steps/s "
+            "after compilation",
+            file=out,
+        )
+    return state, exit_code
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m rsajax.train",
+        description="Train a residual copilot with constrained PPO (Schaff & Walter 2020).",
+    )
+    p.add_argument("--config", help="YAML preset (configs/*.yaml); defaults when omitted")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config key, e.g. --set total_steps=1e6 --set ppo.lr=3e-4",
+    )
+    p.add_argument("--run-dir", required=True, help="folder for metrics, events, checkpoints")
+    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    p.add_argument("--print-config", action="store_true", help="print the resolved config, exit")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        config = config_lib.load(args.config, args.set)
+    except config_lib.ConfigError as err:
+        print(f"config error: {err}", file=sys.stderr)
+        return 2
+    if args.print_config:
+        import yaml
+
+        print(yaml.safe_dump(config_lib.to_dict(config), sort_keys=False))
+        return 0
+    from rsajax.checkpoint import CheckpointError
+
+    try:
+        _, code = run(config, args.run_dir, resume=args.resume)
+    except config_lib.ConfigError as err:
+        print(f"config error: {err}", file=sys.stderr)
+        return 2
+    except CheckpointError as err:
+        print(f"checkpoint error: {err}", file=sys.stderr)
+        return 4
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

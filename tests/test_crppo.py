@@ -1,0 +1,226 @@
+"""rsajax.crppo and rsajax.copilot on the affine world at tiny sizes."""
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rsajax import config as C
+from rsajax import copilot as cp
+from rsajax import crppo
+
+# batch 4 x 16 = 64 steps per update; updates 1-2 warm up (steps before < 128); lambda
+# thaws from update 4 (steps before >= 192); d = +100 per episode cannot be met
+# (rewards are negative), so the constraint is violated and lambda must grow.
+TINY = [
+    "env.name=affine",
+    "env.fuel_term=false",
+    "env.n_envs=4",
+    "pilot.kind=noisy",
+    "ppo.rollout_steps=16",
+    "ppo.minibatch_size=32",
+    "ppo.epochs=2",
+    "ppo.hidden=[32, 32]",
+    "ppo.warmup_steps=128",
+    "lagrange.start_step=192",
+    "lagrange.threshold=100",
+    "lagrange.lr=0.05",
+    "log.updates_per_chunk=1",
+    "total_steps=320",
+]
+SHARED = Path(__file__).resolve().parents[2] / "shared"
+
+
+def tiny(*extra):
+    return C.load(None, TINY + list(extra))
+
+
+def _leaves(tree):
+    return [np.asarray(x) for x in jax.tree.leaves(tree)]
+
+
+def _same(a, b):
+    return all(np.array_equal(x, y) for x, y in zip(_leaves(a), _leaves(b), strict=True))
+
+
+def test_warmup_lambda_freeze_and_direction():
+    trainer = crppo.make_trainer(tiny())
+    state = trainer.init(jax.random.PRNGKey(0))
+    policy0, value0 = state.copilot.policy, state.copilot.value
+    rows = []
+    for _ in range(5):
+        new, m = trainer.run_chunk(state, 1)
+        m = {k: float(v[0]) for k, v in m.items()}
+        rows.append(m)
+        if m["warmup"]:
+            # only the value trains; the residual is exactly 0
+            assert _same(new.copilot.policy, policy0)
+            assert not _same(new.copilot.value, state.copilot.value)
+            assert m["residual_norm"] == 0.0 and m["approx_kl"] == 0.0
+        else:
+            assert not _same(new.copilot.policy, state.copilot.policy)
+            assert m["residual_norm"] > 0.0
+        state = new
+    assert [r["warmup"] for r in rows] == [1, 1, 0, 0, 0]
+    assert [r["lambda_frozen"] for r in rows] == [1, 1, 1, 0, 0]
+    lambdas = [r["lambda"] for r in rows]
+    assert lambdas[0] == lambdas[1] == lambdas[2] == pytest.approx(20.0, abs=1e-6)
+    assert all(r["constraint_margin"] < 0 for r in rows)  # violated throughout
+    assert lambdas[4] > lambdas[3] > lambdas[2]  # so lambda grows once thawed
+    assert [r["env_steps"] for r in rows] == [64, 128, 192, 256, 320]
+    assert not _same(state.copilot.value, value0)
+
+
+def test_vmap_over_seeds_runs_and_differs():
+    train = crppo.make_train(tiny("total_steps=64"))
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)
+    states, metrics = jax.jit(jax.vmap(train))(keys)
+    assert metrics["env_steps"].shape == (2, 1)
+    value_leaves = _leaves(states.copilot.value)
+    assert all(np.all(np.isfinite(x)) for x in value_leaves)
+    assert not all(np.array_equal(x[0], x[1]) for x in value_leaves)
+    assert metrics["value_loss"][0, 0] != metrics["value_loss"][1, 0]
+
+
+def test_untrained_copilot_outputs_zero_mean():
+    params = cp.init_copilot(jax.random.PRNGKey(0), "affine", 7, 2)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (5, 7))
+    pilot_action = jnp.ones((5, 2)) * 0.3
+    mean, log_std = cp.policy_dist(params, obs, pilot_action)
+    assert np.all(np.asarray(mean) == 0.0) and np.all(np.asarray(log_std) == 0.0)
+    residual = cp.copilot_act(params, obs, pilot_action, jax.random.PRNGKey(2), True)
+    assert np.all(np.asarray(residual) == 0.0)
+    sampled = cp.copilot_act(params, obs * 100, pilot_action, jax.random.PRNGKey(3), False)
+    assert np.all(np.abs(np.asarray(sampled)) <= cp.RESIDUAL_LIMIT)
+
+
+def _random_head(params, key):
+    """Non-zero heads, so the copilot's output depends on its input."""
+    leaves, treedef = jax.tree.flatten(params.policy)
+    keys = jax.random.split(key, len(leaves))
+    leaves = [jax.random.normal(k, x.shape) * 0.05 for k, x in zip(keys, leaves, strict=True)]
+    return params.replace(policy=jax.tree.unflatten(treedef, leaves))
+
+
+def _check_goal_blind(family, obs, goal_indices, other_index):
+    n, obs_size = obs.shape
+    act_size = {"lunar": 2, "drone": 4, "affine": 2}[family]
+    params = _random_head(cp.init_copilot(jax.random.PRNGKey(0), family, obs_size, act_size),
+                          jax.random.PRNGKey(1))  # fmt: skip
+    pilot_action = jnp.full((n, act_size), 0.2)
+    key = jax.random.PRNGKey(2)
+    moved = obs.at[:, jnp.asarray(goal_indices)].add(0.37)
+    for f in (cp.copilot_input,):
+        a = f(family, False, obs, pilot_action)
+        b = f(family, False, moved, pilot_action)
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+        assert a.shape == (n, obs_size - len(goal_indices) + act_size)
+    r1 = cp.copilot_act(params, obs, pilot_action, key, False)
+    r2 = cp.copilot_act(params, moved, pilot_action, key, False)
+    assert np.array_equal(np.asarray(r1), np.asarray(r2))
+    assert np.array_equal(
+        np.asarray(cp.value(params, obs, pilot_action)),
+        np.asarray(cp.value(params, moved, pilot_action)),
+    )
+    # a non-goal entry does reach the copilot (so the check above can fail)
+    other = obs.at[:, other_index].add(0.37)
+    mean1, _ = cp.policy_dist(params, obs, pilot_action)
+    mean3, _ = cp.policy_dist(params, other, pilot_action)
+    assert not np.array_equal(np.asarray(mean1), np.asarray(mean3))
+    # and a released-style copilot (full obs) does see the goal
+    full = cp.copilot_input(family, True, obs, pilot_action)
+    assert not np.array_equal(
+        np.asarray(full), np.asarray(cp.copilot_input(family, True, moved, pilot_action))
+    )
+
+
+def test_goal_blindness_hand_built_obs():
+    key = jax.random.PRNGKey(5)
+    _check_goal_blind("lunar", jax.random.normal(key, (3, 31)), (8,), 0)
+    _check_goal_blind("drone", jax.random.normal(key, (3, 15)), (12, 13, 14), 0)
+    _check_goal_blind("affine", jax.random.normal(key, (3, 7)), (6,), 0)
+
+
+@pytest.mark.slow  # compiles a world's reset (minutes for the lander on a loaded 2-core CPU)
+@pytest.mark.parametrize(
+    "world_name, family, goal, other",
+    [("lunar_lander", "lunar", (8,), 1), ("drone_stabilizer", "drone", (12, 13, 14), 2)],
+)
+def test_goal_blindness_through_the_worlds(world_name, family, goal, other):
+    try:
+        from rsajax.envs import make
+
+        world, params = make(world_name)
+    except (ImportError, AttributeError) as err:  # pragma: no cover - world not there yet
+        pytest.skip(f"{world_name} not available: {err}")
+    reset = jax.jit(jax.vmap(world.reset, in_axes=(0, None)))
+    obs = reset(jax.random.split(jax.random.PRNGKey(0), 2), params).obs
+    module = __import__(f"rsajax.envs.{family}", fromlist=["GOAL_OBS_INDICES"])
+    assert tuple(module.GOAL_OBS_INDICES) == goal
+    _check_goal_blind(family, obs, goal, other)
+
+
+def test_fuel_term_by_hand():
+    pytest.importorskip("rsajax.envs.lunar")
+    # pilot (1, 0): m = 1, s = 0; applied (0, 0.75): m = 0, s = 0.75
+    # min(0, 0.3*(0-1) + 0.03*(0.75-0)) = -0.2775 (the copilot saved fuel: no pay)
+    # pilot (0, 0), applied (1, 1): min(0, 0.3 + 0.03) = 0 (R_general already charges it)
+    pilot = jnp.asarray([[1.0, 0.0], [0.0, 0.0]])
+    applied = jnp.asarray([[0.0, 0.75], [1.0, 1.0]])
+    np.testing.assert_allclose(crppo.fuel_term(applied, pilot), [-0.2775, 0.0], rtol=1e-6)
+
+
+def test_released_copilot_loads():
+    path = SHARED / "rsa_release" / "pretrained_lunar" / "ckpts" / "100007936.pt"
+    if not path.is_file():
+        pytest.skip(f"release not found at {path}")
+    pytest.importorskip("rsajax.interop.rsa")
+    params, lambda_param = cp.load_released(path, "lunar")
+    assert params.full_obs and params.action_size == 2
+    obs = jnp.zeros((2, 31))
+    residual = cp.copilot_act(params, obs, jnp.zeros((2, 2)), jax.random.PRNGKey(0), True)
+    assert residual.shape == (2, 2) and np.all(np.isfinite(np.asarray(residual)))
+    assert np.isfinite(lambda_param)
+
+
+def test_batched_autoreset_matches_core_autoreset():
+    from rsajax.envs import autoreset_step, make
+
+    world, params = make("affine")
+    params = params.replace(max_steps=5, bound=jnp.float32(1.5))  # frequent ends of both kinds
+    n = 6
+    state = jax.vmap(world.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(3), n),
+                                                     params)  # fmt: skip
+    state = state.replace(info={**state.info, "final_obs": state.obs})
+    ref_step = jax.jit(jax.vmap(lambda s, a: autoreset_step(world, s, a, params)))
+    new_step = jax.jit(lambda s, a: crppo.batched_autoreset_step(world, s, a, params))
+    ref, new = state, state
+    ends = 0
+    for t in range(12):
+        action = jax.random.uniform(jax.random.PRNGKey(t), (n, 2), minval=-1.0, maxval=1.0)
+        ref, new = ref_step(ref, action), new_step(new, action)
+        ends += int(np.sum(np.asarray(ref.done)))
+        assert _same(ref, new), f"differs at step {t}"
+    assert ends > 0
+    assert np.any(np.asarray(ref.info["crash"]) > 0) or ends >= n  # both branches ran
+
+
+def test_scripted_lunar_expert_lands_in_gymnasium():
+    """The repo-only expert flies gymnasium's Box2D lander (an independent simulator)."""
+    gym = pytest.importorskip("gymnasium")
+    pilot = crppo.scripted_lunar_expert()
+    act = jax.jit(lambda obs: pilot.act(pilot.params, None, obs, jax.random.PRNGKey(0))[0])
+    env = gym.make("LunarLanderContinuous-v3")
+    landed = 0
+    for seed in range(5):
+        obs, _ = env.reset(seed=seed)
+        for _ in range(1000):
+            full = np.zeros((1, 31), np.float32)
+            full[0, :8] = obs  # gymnasium's pad is at x = 0, i.e. obs[8] = 0
+            obs, reward, terminated, truncated, _ = env.step(np.asarray(act(full))[0])
+            if terminated or truncated:
+                break
+        landed += int(terminated and reward == 100)
+    assert landed >= 4

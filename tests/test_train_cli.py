@@ -1,0 +1,170 @@
+"""`python -m rsajax.train`'s driver: resume equality, NaN stop, refusals, SIGINT, CLI."""
+
+import hashlib
+import json
+import signal
+
+import jax
+import numpy as np
+import pytest
+
+from rsajax import checkpoint as ckpt
+from rsajax import config as C
+from rsajax import crppo, train
+
+# the same computation as tests/test_crppo.py's TINY, so the compiled chunk is shared
+TINY = [
+    "env.name=affine",
+    "env.fuel_term=false",
+    "env.n_envs=4",
+    "pilot.kind=noisy",
+    "ppo.rollout_steps=16",
+    "ppo.minibatch_size=32",
+    "ppo.epochs=2",
+    "ppo.hidden=[32, 32]",
+    "ppo.warmup_steps=128",
+    "lagrange.start_step=192",
+    "lagrange.threshold=100",
+    "lagrange.lr=0.05",
+    "log.updates_per_chunk=1",
+    "log.checkpoint_every_chunks=1",
+    "log.tensorboard=false",
+    "log.progress=false",
+    "total_steps=256",
+]
+
+
+def tiny(*extra):
+    return C.load(None, TINY + list(extra))
+
+
+def _metric_rows(run_dir):
+    rows = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    for r in rows:
+        r.pop("wall_s")
+    return rows
+
+
+def _tree_digest(folder):
+    h = hashlib.sha256()
+    for p in sorted(folder.rglob("*")):
+        if p.is_file():
+            h.update(str(p.relative_to(folder)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def test_resume_equals_uninterrupted_run(tmp_path):
+    config = tiny()
+    full, code = train.run(config, tmp_path / "full")
+    assert code == 0 and int(full.update) == 4
+    part, code = train.run(config, tmp_path / "split", max_chunks=2)
+    assert code == 0 and int(part.update) == 2
+    # a metric line written after the last checkpoint (a crash between them) is dropped
+    with (tmp_path / "split" / "metrics.jsonl").open("a") as f:
+        f.write(json.dumps({"update": 3, "stale": True}) + "\n")
+    resumed, code = train.run(config, tmp_path / "split", resume=True)
+    assert code == 0 and int(resumed.update) == 4
+    a, b = jax.tree.leaves(full), jax.tree.leaves(resumed)
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        assert np.array_equal(np.asarray(x), np.asarray(y))  # bit for bit
+    assert _metric_rows(tmp_path / "full") == _metric_rows(tmp_path / "split")
+    # the resolved config lies beside every checkpoint
+    last = ckpt.latest(tmp_path / "split" / "checkpoints")
+    assert C.load(last / "config.yaml") == config
+    meta = json.loads((last / "meta.json").read_text())
+    assert meta["update"] == 4 and meta["versions"]["jax"] == jax.__version__
+
+
+def test_resume_refuses_other_config_and_corruption(tmp_path):
+    config = tiny("total_steps=64")
+    train.run(config, tmp_path / "r")
+    ckpt_dir = tmp_path / "r" / "checkpoints"
+    before = _tree_digest(ckpt_dir)
+    with pytest.raises(ckpt.CheckpointError, match="ppo.lr"):
+        train.run(tiny("total_steps=128", "ppo.lr=3e-4"), tmp_path / "r", resume=True)
+    with pytest.raises(ckpt.CheckpointError, match="--resume"):
+        train.run(config, tmp_path / "r")  # not resuming into a folder with checkpoints
+    assert _tree_digest(ckpt_dir) == before
+    # damage the saved state: one flipped byte in the largest data file
+    latest = ckpt.latest(ckpt_dir)
+    data = max((p for p in (latest / "state").rglob("*") if p.is_file()),
+               key=lambda p: p.stat().st_size)  # fmt: skip
+    raw = bytearray(data.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    data.write_bytes(bytes(raw))
+    damaged = _tree_digest(ckpt_dir)
+    with pytest.raises(ckpt.CheckpointError, match=str(latest.name)):
+        train.run(tiny("total_steps=128"), tmp_path / "r", resume=True)
+    assert _tree_digest(ckpt_dir) == damaged  # left untouched
+    assert main_code(["--run-dir", str(tmp_path / "r"), "--resume", *sets("total_steps=128")]) == 4
+
+
+def sets(*extra):
+    out = []
+    for item in TINY + list(extra):
+        out += ["--set", item]
+    return out
+
+
+def main_code(argv):
+    return train.main(argv)
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypatch, capsys):
+    config = tiny()
+    real = crppo.make_trainer(config)
+    calls = {"n": 0}
+
+    def poisoned_chunk(state, n):
+        state, metrics = real.run_chunk(state, n)
+        calls["n"] += 1
+        if calls["n"] == 3:  # the third chunk (update 3) reports a NaN value loss
+            metrics = dict(metrics, value_loss=metrics["value_loss"] * np.nan)
+        return state, metrics
+
+    monkeypatch.setattr(crppo, "make_trainer", lambda c: real._replace(run_chunk=poisoned_chunk))
+    state, code = train.run(config, tmp_path / "nan")
+    assert code == 3 and int(state.update) == 2
+    err = capsys.readouterr().err
+    assert "value_loss" in err and "update 3" in err
+    latest = ckpt.latest(tmp_path / "nan" / "checkpoints")
+    assert latest.name == "update_00000002"
+    assert len(_metric_rows(tmp_path / "nan")) == 2
+
+
+def test_sigint_saves_and_exits(tmp_path, monkeypatch):
+    config = tiny("log.checkpoint_every_chunks=100")
+    real = crppo.make_trainer(config)
+
+    def interrupted_chunk(state, n):
+        out = real.run_chunk(state, n)
+        signal.raise_signal(signal.SIGINT)  # as if Ctrl-C arrived during the chunk
+        return out
+
+    monkeypatch.setattr(crppo, "make_trainer", lambda c: real._replace(run_chunk=interrupted_chunk))
+    state, code = train.run(config, tmp_path / "int")
+    assert code == 130 and int(state.update) == 1
+    assert ckpt.latest(tmp_path / "int" / "checkpoints").name == "update_00000001"
+
+
+def test_cli_config_errors_exit_2_before_compiling(tmp_path, capsys):
+    assert train.main(["--run-dir", str(tmp_path), "--set", "ppo.lr=-1"]) == 2
+    assert "ppo.lr" in capsys.readouterr().err
+    assert train.main(["--run-dir", str(tmp_path), "--set", "ppo.minibatch_size=1000"]) == 2
+    assert "ppo.minibatch_size" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())  # nothing written
+
+
+def test_cli_writes_run_folder(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # a relative --run-dir (orbax itself wants absolute paths)
+    run_dir = tmp_path / "cli"
+    code = train.main(["--run-dir", "cli", *sets("total_steps=128", "log.progress=true",
+                                                        "log.tensorboard=true")])  # fmt: skip
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "steps/s" in out and "lambda" in out
+    assert (run_dir / "config.yaml").is_file() and len(_metric_rows(run_dir)) == 2
+    assert any((run_dir / "tb").iterdir())
+    assert ckpt.latest(run_dir / "checkpoints").name == "update_00000002"
