@@ -21,6 +21,8 @@ for one env (vmap for a batch):
         "terminated"  [] float32 1.0 when the episode ended by an event of the world
         "truncated"   [] float32 1.0 when it ended by the time limit alone
         "success", "crash", "timeout"  [] float32 outcome flags (0/1), set on the last step
+        "final_obs"   [observation_size] the episode's last observation; `reset` sets it
+                      to the first one so the info pytree keeps one structure in a scan
 
 Termination and truncation are kept apart so that value targets bootstrap through a
 time-limit end and not through a crash. `params` is a dataclass of physical and task
