@@ -92,9 +92,22 @@ def _disk(img, row, col, radius, color, clip=None):
 
 
 def _line(img, p0, p1, color, width=2.0, clip=None):
-    length = max(abs(p1[0] - p0[0]), abs(p1[1] - p0[1]))
-    for t in np.linspace(0.0, 1.0, int(2 * length) + 2):
-        _disk(img, p0[0] + t * (p1[0] - p0[0]), p0[1] + t * (p1[1] - p0[1]), width / 2, color, clip)
+    """Thick segment p0-p1 (row, col): one mask of the pixels within width/2 of it."""
+    r0, r1, c0, c1 = clip if clip is not None else (0, img.shape[0], 0, img.shape[1])
+    half = max(width / 2.0, 0.75)
+    lo_r = max(int(min(p0[0], p1[0]) - half - 1), r0)
+    hi_r = min(int(max(p0[0], p1[0]) + half + 2), r1)
+    lo_c = max(int(min(p0[1], p1[1]) - half - 1), c0)
+    hi_c = min(int(max(p0[1], p1[1]) + half + 2), c1)
+    if lo_r >= hi_r or lo_c >= hi_c:
+        return
+    rr, cc = np.mgrid[lo_r:hi_r, lo_c:hi_c]
+    pr, pc = rr + 0.5 - p0[0], cc + 0.5 - p0[1]
+    dr, dc = p1[0] - p0[0], p1[1] - p0[1]
+    # parameter of the closest point on the segment, clamped to its ends
+    t = np.clip((pr * dr + pc * dc) / max(dr * dr + dc * dc, 1e-12), 0.0, 1.0)
+    mask = (pr - t * dr) ** 2 + (pc - t * dc) ** 2 <= half**2
+    img[lo_r:hi_r, lo_c:hi_c][mask] = color
 
 
 def _unpack(state: Any) -> tuple[np.ndarray, np.ndarray]:
