@@ -1,0 +1,1174 @@
+"""A small rigid-body solver for the lunar lander's fixed topology, pure JAX.
+
+Three dynamic bodies (hull hexagon, two leg boxes), two revolute joints (point
+constraint, motor with a torque budget, angle limit as an inequality), and contacts
+of each leg with the terrain polyline, solved the way Box2D 2.3 solves them:
+
+1. narrow phase from the positions the previous step left (edge-vs-polygon manifold,
+   up to two points, 0.01 skin on each shape); begin/end-contact events fire here, so
+   contact flags after step N describe the bodies as step N-1 left them;
+2. gravity integrated into the velocities;
+3. warm start (contact impulses matched by contact feature id, joint impulses carried),
+   then `velocity_iterations` sweeps of joints then contacts (sequential impulses,
+   two-point block solver, friction clamped by mu * normal impulse);
+4. positions integrated (translation/rotation per step capped at 2 m / pi/2);
+5. up to `position_iterations` sweeps of non-linear Gauss-Seidel position correction
+   (Baumgarte 0.2, slop 0.005, max correction 0.2; joints likewise), stopping as Box2D
+   does once contacts are within 3 slops and joints within their slops;
+6. sleep timers (0.5 s below 0.01 m/s and 2 deg/s for every body);
+7. continuous collision for the legs: a leg that would end the step deeper than
+   Box2D's time-of-impact target is moved back to its time of impact, pushed out with
+   the TOI Baumgarte (0.75), its contact velocities solved alone, and the rest of the
+   step integrated, as Box2D's `SolveTOI` does; its begin-contact event fires in the
+   same step. A hull that would end the step that deep is flagged touching at once
+   (Box2D's TOI update fires its begin-contact in the same step).
+
+The hull's own ground contact is detected but not solved: a hull touching the ground
+ends the episode (game over) in the same step, so its contact impulses never matter.
+
+Everything is written for one env (vmap for a batch): small fixed-size arrays,
+`jnp.where` instead of branches, one-hot selection instead of gathers, float32.
+Body arrays hold the hull at index 0 and the legs at 1 and 2 (leg 0 is the one on
+the +x side, as the observation's index 6). Positions here are centres of mass.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+F32 = jnp.float32
+
+# Box2D 2.3 settings (b2Settings.h) that this world never changes.
+LINEAR_SLOP = 0.005
+ANGULAR_SLOP = 2.0 / 180.0 * 3.14159265359
+POLYGON_RADIUS = 0.01  # skin of every polygon and edge
+TOTAL_RADIUS = 2.0 * POLYGON_RADIUS
+MAX_LINEAR_CORRECTION = 0.2
+MAX_ANGULAR_CORRECTION = 8.0 / 180.0 * 3.14159265359
+BAUMGARTE = 0.2
+TOI_BAUMGARTE = 0.75
+MAX_TRANSLATION = 2.0
+MAX_ROTATION = 0.5 * 3.14159265359
+LINEAR_SLEEP_TOLERANCE = 0.01
+ANGULAR_SLEEP_TOLERANCE = 2.0 / 180.0 * 3.14159265359
+TIME_TO_SLEEP = 0.5
+MAX_CONDITION_NUMBER = 1000.0
+# b2TimeOfImpact: target separation of the core shapes and its tolerance.
+TOI_TARGET = max(LINEAR_SLOP, TOTAL_RADIUS - 3.0 * LINEAR_SLOP)
+TOI_TOLERANCE = 0.25 * LINEAR_SLOP
+
+LIMIT_INACTIVE, LIMIT_LOWER, LIMIT_UPPER = 0, 1, 2
+N_SEGMENTS = 10  # terrain polyline segments
+N_SLOTS = 2  # candidate terrain segments per body (a body spans at most two)
+
+
+@struct.dataclass
+class Bodies:
+    """Rigid-body state of hull (0), leg 0 (1), leg 1 (2); centre-of-mass frame.
+
+    com [3, 2], angle [3], vel [3, 2] (centre-of-mass velocity), angvel [3].
+    """
+
+    com: jax.Array
+    angle: jax.Array
+    vel: jax.Array
+    angvel: jax.Array
+
+
+@struct.dataclass
+class SolverMemory:
+    """What Box2D keeps between steps: warm-start impulses, events, sleep.
+
+    joint_impulse [2, 3] (point x, y, limit), motor_impulse [2], limit_state [2] int32,
+    contact_segment [2, 2] int32 (leg, slot) -> segment of the stored impulses,
+    contact_id [2, 2, 2] int32 feature keys, normal_impulse / tangent_impulse [2, 2, 2],
+    leg_touching [2, 10] bool (leg x segment manifold had points), leg_contact [2] bool
+    (the listener's ground_contact flags), hull_touching [] bool, sleep_time [3],
+    awake [] bool.
+    """
+
+    joint_impulse: jax.Array
+    motor_impulse: jax.Array
+    limit_state: jax.Array
+    contact_segment: jax.Array
+    contact_id: jax.Array
+    normal_impulse: jax.Array
+    tangent_impulse: jax.Array
+    leg_touching: jax.Array
+    leg_contact: jax.Array
+    hull_touching: jax.Array
+    sleep_time: jax.Array
+    awake: jax.Array
+
+
+def initial_memory() -> SolverMemory:
+    """A fresh world's memory: no impulses, no contacts, awake."""
+    return SolverMemory(
+        joint_impulse=jnp.zeros((2, 3), F32),
+        motor_impulse=jnp.zeros((2,), F32),
+        limit_state=jnp.zeros((2,), jnp.int32),
+        contact_segment=jnp.full((2, N_SLOTS), -1, jnp.int32),
+        contact_id=jnp.zeros((2, N_SLOTS, 2), jnp.int32),
+        normal_impulse=jnp.zeros((2, N_SLOTS, 2), F32),
+        tangent_impulse=jnp.zeros((2, N_SLOTS, 2), F32),
+        leg_touching=jnp.zeros((2, N_SEGMENTS), bool),
+        leg_contact=jnp.zeros((2,), bool),
+        hull_touching=jnp.zeros((), bool),
+        sleep_time=jnp.zeros((3,), F32),
+        awake=jnp.ones((), bool),
+    )
+
+
+# ----------------------------------------------------------------------------- 2-D helpers
+# Vectors are arrays whose last axis has size 2.
+
+
+def _v(x, y):
+    return jnp.stack([x, y], axis=-1)
+
+
+def _dot(a, b):
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
+
+
+def _cross(a, b):
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _cross_sv(s, v):  # s x v for scalar s
+    return _v(-s * v[..., 1], s * v[..., 0])
+
+
+def _rot(c, s, v):  # rotate v by the angle whose cos/sin are c, s
+    return _v(c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1])
+
+
+def _rot_t(c, s, v):  # inverse rotation
+    return _v(c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1])
+
+
+def _select(onehot, table):
+    """table[idx] as a masked sum: onehot [..., n], table [..., n, k] -> [..., k]."""
+    return jnp.sum(onehot[..., None] * table, axis=-2)
+
+
+def _safe_div(a, b):
+    ok = b != 0
+    return jnp.where(ok, a / jnp.where(ok, b, 1.0), 0.0)
+
+
+# ----------------------------------------------------------------------------- geometry
+
+
+def polygon_normals(local_vertices):
+    """Outward unit normals of a CCW polygon [n, 2] (edge i from vertex i to i+1)."""
+    edge = jnp.roll(local_vertices, -1, axis=0) - local_vertices
+    n = _v(edge[:, 1], -edge[:, 0])
+    return n / jnp.linalg.norm(n, axis=-1, keepdims=True)
+
+
+def body_frame(com, angle, local_center):
+    """(cos, sin, origin) of a body from its centre of mass and angle."""
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    origin = com - _rot(c, s, local_center)
+    return c, s, origin
+
+
+def candidate_segments(xmin, xmax):
+    """The two terrain segments (of 10, each 2 m wide) a body of x-extent [xmin, xmax]
+    can be within contact distance of. Returns int32 [2]."""
+    k0 = jnp.floor((xmin - 3.0 * TOTAL_RADIUS) / 2.0).astype(jnp.int32)
+    k0 = jnp.clip(k0, 0, N_SEGMENTS - 2)
+    del xmax  # bodies are narrower than a chunk, so k0 and k0 + 1 cover them
+    return jnp.stack([k0, k0 + 1])
+
+
+def segment_endpoints(terrain, seg):
+    """terrain [11, 2], seg int32 [...] -> (v1, v2) each [..., 2], without gathers."""
+    onehot = (seg[..., None] == jnp.arange(N_SEGMENTS + 1)).astype(F32)
+    onehot2 = (seg[..., None] + 1 == jnp.arange(N_SEGMENTS + 1)).astype(F32)
+    return _select(onehot, terrain), _select(onehot2, terrain)
+
+
+# ----------------------------------------------------------------------------- narrow phase
+
+
+def _pack_id(index_a, index_b, type_a, type_b):
+    return index_a + index_b * 256 + type_a * 65536 + type_b * 16777216
+
+
+def _clip_segment(p0, id0, p1, id1, normal, offset, vertex_index_a):
+    """b2ClipSegmentToLine: keep the part of segment (p0, p1) with dot(n, p) <= offset."""
+    d0 = _dot(normal, p0) - offset
+    d1 = _dot(normal, p1) - offset
+    keep0 = d0 <= 0.0
+    keep1 = d1 <= 0.0
+    crosses = d0 * d1 < 0.0
+    t = _safe_div(d0, d0 - d1)
+    pi = p0 + t[..., None] * (p1 - p0)
+    # the new point: vertex of the reference face (A) on face (B) of the incident edge
+    index_b0 = (id0 // 256) % 256
+    idi = _pack_id(vertex_index_a, index_b0, 0, 1)
+    count = keep0.astype(jnp.int32) + keep1.astype(jnp.int32) + crosses.astype(jnp.int32)
+    out0 = jnp.where(keep0[..., None], p0, jnp.where(keep1[..., None], p1, pi))
+    out0_id = jnp.where(keep0, id0, jnp.where(keep1, id1, idi))
+    out1 = jnp.where((keep0 & keep1)[..., None], p1, pi)
+    out1_id = jnp.where(keep0 & keep1, id1, idi)
+    return out0, out0_id, out1, out1_id, count >= 2
+
+
+def collide_edge_polygon(v1, v2, local_vertices, local_normals, local_center, com, angle):
+    """Box2D 2.3's edge (static, world frame) vs polygon manifold, no ghost vertices.
+
+    v1, v2 [2]; polygon given by local vertices/normals [n, 2] of a body with centre of
+    mass `com` [2] and `angle` []. Returns a dict:
+      count [] int32 (0..2), face_b [] bool (reference face on the polygon),
+      local_normal [2], local_point [2] (world for face A, body-local for face B),
+      points [2, 2] (body-local for face A, world for face B), ids [2] int32,
+      separation [] (SAT separation of the core shapes, for the TOI test).
+    """
+    n = local_vertices.shape[0]
+    c, s, origin = body_frame(com, angle, local_center)
+    verts = origin + _rot(c, s, local_vertices)  # [n, 2] world
+    norms = _rot(c, s, local_normals)
+    edge1 = v2 - v1
+    edge1 = edge1 / jnp.linalg.norm(edge1)
+    normal1 = _v(edge1[1], -edge1[0])
+    front = _dot(normal1, com - v1) >= 0.0
+    normal = jnp.where(front, normal1, -normal1)
+
+    edge_sep = jnp.min(_dot(normal[None, :], verts - v1[None, :]))
+    neg_n = -norms
+    s_poly = jnp.minimum(_dot(neg_n, verts - v1[None, :]), _dot(neg_n, verts - v2[None, :]))
+    poly_idx = jnp.argmax(s_poly)
+    poly_sep = jnp.max(s_poly)
+    separated = (edge_sep > TOTAL_RADIUS) | (poly_sep > TOTAL_RADIUS)
+    use_face_b = poly_sep > 0.98 * edge_sep + 0.001
+
+    ar = jnp.arange(n)
+    # face A: incident face of the polygon most anti-parallel to the edge normal
+    best = jnp.argmin(_dot(normal[None, :], norms))
+    oh_i1 = (ar == best).astype(F32)
+    oh_i2 = (ar == (best + 1) % n).astype(F32)
+    a_ie0, a_ie1 = _select(oh_i1, verts), _select(oh_i2, verts)
+    a_id0 = _pack_id(0, best, 1, 0)
+    a_id1 = _pack_id(0, (best + 1) % n, 1, 0)
+    a_rv1 = jnp.where(front, v1, v2)
+    a_rv2 = jnp.where(front, v2, v1)
+    a_rf_i1 = jnp.where(front, 0, 1)
+    a_rf_i2 = jnp.where(front, 1, 0)
+    # face B: the polygon's face is the reference, the edge is incident
+    oh_r1 = (ar == poly_idx).astype(F32)
+    oh_r2 = (ar == (poly_idx + 1) % n).astype(F32)
+    b_rv1, b_rv2 = _select(oh_r1, verts), _select(oh_r2, verts)
+    b_rn = _select(oh_r1, norms)
+    b_id = _pack_id(0, poly_idx, 0, 1)
+
+    ie0 = jnp.where(use_face_b, v1, a_ie0)
+    ie1 = jnp.where(use_face_b, v2, a_ie1)
+    id0 = jnp.where(use_face_b, b_id, a_id0)
+    id1 = jnp.where(use_face_b, b_id, a_id1)
+    rv1 = jnp.where(use_face_b, b_rv1, a_rv1)
+    rv2 = jnp.where(use_face_b, b_rv2, a_rv2)
+    rn = jnp.where(use_face_b, b_rn, normal)
+    rf_i1 = jnp.where(use_face_b, poly_idx, a_rf_i1)
+    rf_i2 = jnp.where(use_face_b, (poly_idx + 1) % n, a_rf_i2)
+
+    side1 = _v(rn[1], -rn[0])
+    off1 = _dot(side1, rv1)
+    off2 = _dot(-side1, rv2)
+    p0, q0, p1, q1, ok1 = _clip_segment(ie0, id0, ie1, id1, side1, off1, rf_i1)
+    p0, q0, p1, q1, ok2 = _clip_segment(p0, q0, p1, q1, -side1, off2, rf_i2)
+
+    sep0 = _dot(rn, p0 - rv1)
+    sep1 = _dot(rn, p1 - rv1)
+    keep0 = sep0 <= TOTAL_RADIUS
+    keep1 = sep1 <= TOTAL_RADIUS
+    valid = (~separated) & ok1 & ok2
+    count = jnp.where(valid, keep0.astype(jnp.int32) + keep1.astype(jnp.int32), 0)
+    pt0 = jnp.where(keep0, p0, p1)
+    id_0 = jnp.where(keep0, q0, q1)
+    pt1 = p1
+    id_1 = q1
+    pts = jnp.stack([pt0, pt1])  # [2, 2] world
+    ids = jnp.stack([id_0, id_1])
+    # face A: points stored in the polygon's frame; face B: ids swapped A <-> B
+    pts_local = _rot_t(c, s, pts - origin[None, :])
+    ia, ib, ta, tb = ids % 256, (ids // 256) % 256, (ids // 65536) % 256, ids // 16777216
+    ids_b = _pack_id(ib, ia, tb, ta)
+    oh_rl = oh_r1
+    local_normal = jnp.where(use_face_b, _select(oh_rl, local_normals), rn)
+    local_point = jnp.where(use_face_b, _select(oh_rl, local_vertices), rv1)
+    return dict(
+        count=count,
+        face_b=use_face_b,
+        local_normal=local_normal,
+        local_point=local_point,
+        points=jnp.where(use_face_b, pts, pts_local),
+        ids=jnp.where(use_face_b, ids_b, ids),
+        separation=jnp.maximum(edge_sep, poly_sep),
+    )
+
+
+def _world_manifold(m, com, angle, local_center):
+    """b2WorldManifold for a static edge A and body B: normal [2] (A to B),
+    points [2, 2] (midway between the skins), separations [2]."""
+    c, s, origin = body_frame(com, angle, local_center)
+    # face A: reference on the edge (world), points on the body
+    a_normal = m["local_normal"]
+    a_plane = m["local_point"]
+    a_clip = origin[None, :] + _rot(c, s, m["points"])
+    a_ca = (
+        a_clip
+        + (POLYGON_RADIUS - _dot(a_clip - a_plane[None, :], a_normal[None, :]))[:, None]
+        * a_normal[None, :]
+    )
+    a_cb = a_clip - POLYGON_RADIUS * a_normal[None, :]
+    # face B: reference on the body, points on the edge (world)
+    b_normal = _rot(c, s, m["local_normal"])
+    b_plane = origin + _rot(c, s, m["local_point"])
+    b_clip = m["points"]
+    b_cb = (
+        b_clip
+        + (POLYGON_RADIUS - _dot(b_clip - b_plane[None, :], b_normal[None, :]))[:, None]
+        * b_normal[None, :]
+    )
+    b_ca = b_clip - POLYGON_RADIUS * b_normal[None, :]
+    fb = m["face_b"]
+    normal = jnp.where(fb, -b_normal, a_normal)
+    ca = jnp.where(fb, b_ca, a_ca)
+    cb = jnp.where(fb, b_cb, a_cb)
+    points = 0.5 * (ca + cb)
+    seps = _dot(cb - ca, normal[None, :])
+    return normal, points, seps
+
+
+def _position_manifold(m, j, com, angle, local_center):
+    """b2PositionSolverManifold for point j: (normal, point, separation)."""
+    c, s, origin = body_frame(com, angle, local_center)
+    pt = m["points"][j]
+    a_clip = origin + _rot(c, s, pt)
+    a_sep = _dot(a_clip - m["local_point"], m["local_normal"]) - TOTAL_RADIUS
+    b_normal = _rot(c, s, m["local_normal"])
+    b_plane = origin + _rot(c, s, m["local_point"])
+    b_sep = _dot(pt - b_plane, b_normal) - TOTAL_RADIUS
+    fb = m["face_b"]
+    normal = jnp.where(fb, -b_normal, m["local_normal"])
+    point = jnp.where(fb, pt, a_clip)
+    sep = jnp.where(fb, b_sep, a_sep)
+    return normal, point, sep
+
+
+# ----------------------------------------------------------------------------- shapes
+
+
+def shapes(params):
+    """Local geometry: hull vertices/normals [6, 2], leg vertices/normals [4, 2]."""
+    hull_v = jnp.asarray(params.hull_vertices, F32)
+    hx, hy = params.leg_half_width, params.leg_half_height
+    leg_v = jnp.asarray([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]], F32)
+    return hull_v, polygon_normals(hull_v), leg_v, polygon_normals(leg_v)
+
+
+def mass_props(params):
+    """Inverse masses [3] and inverse inertias [3] (about the centres of mass)."""
+    inv_m = jnp.stack(
+        [1.0 / jnp.asarray(params.hull_mass, F32), 1.0 / jnp.asarray(params.leg_mass, F32)]
+    )
+    inv_i = jnp.stack(
+        [1.0 / jnp.asarray(params.hull_inertia, F32), 1.0 / jnp.asarray(params.leg_inertia, F32)]
+    )
+    return inv_m[jnp.array([0, 1, 1])], inv_i[jnp.array([0, 1, 1])]
+
+
+def _leg_local_centers():
+    return jnp.zeros((2, 2), F32)
+
+
+def _hull_local_center(params):
+    return jnp.asarray(params.hull_local_center, F32)
+
+
+# ----------------------------------------------------------------------------- contacts
+
+
+def _collide_legs(bodies, terrain, params):
+    """Manifolds of both legs with their two candidate segments: dict of [2, 2, ...]."""
+    _, _, leg_v, leg_n = shapes(params)
+
+    def one_leg(com, ang):
+        c, s = jnp.cos(ang), jnp.sin(ang)
+        wv = com[None, :] + _rot(c, s, leg_v)
+        seg = candidate_segments(jnp.min(wv[:, 0]), jnp.max(wv[:, 0]))
+        v1, v2 = segment_endpoints(terrain, seg)
+        m = jax.vmap(collide_edge_polygon, in_axes=(0, 0, None, None, None, None, None))(
+            v1, v2, leg_v, leg_n, jnp.zeros((2,), F32), com, ang
+        )
+        return seg, m
+
+    return jax.vmap(one_leg)(bodies.com[1:], bodies.angle[1:])
+
+
+def _segment_mask(segs, touching):
+    """Scatter per-slot touching [2, 2] onto per-segment flags [2, 10] without gathers."""
+    oh = segs[..., None] == jnp.arange(N_SEGMENTS)  # [2, 2, 10]
+    return jnp.any(oh & touching[..., None], axis=1)
+
+
+def _match_warm_start(mem, segs, m):
+    """Impulses of last step's manifold points with the same segment and feature id."""
+    same_seg = segs[:, :, None] == mem.contact_segment[:, None, :]  # [leg, new, old]
+    same_id = m["ids"][:, :, :, None, None] == mem.contact_id[:, None, None, :, :]
+    match = same_seg[:, :, None, :, None] & same_id  # [leg, new slot, new pt, old slot, old pt]
+    ni = jnp.sum(jnp.where(match, mem.normal_impulse[:, None, None, :, :], 0.0), axis=(3, 4))
+    ti = jnp.sum(jnp.where(match, mem.tangent_impulse[:, None, None, :, :], 0.0), axis=(3, 4))
+    # an old point matches at most one new point in Box2D; ids within one manifold are
+    # distinct, so the sums above pick one value or none
+    exists = jnp.arange(2)[None, None, :] < m["count"][..., None]
+    return jnp.where(exists, ni, 0.0), jnp.where(exists, ti, 0.0)
+
+
+def _contact_constraints(bodies, m, inv_m, inv_i, friction):
+    """Per (leg, slot): normal [2], rb [2pt, 2], masses, block-solver data."""
+    com = bodies.com[1:]
+    ang = bodies.angle[1:]
+    normal, points, _ = jax.vmap(
+        jax.vmap(_world_manifold, in_axes=(0, None, None, None)), in_axes=(0, 0, 0, None)
+    )(m, com, ang, jnp.zeros((2,), F32))
+    rb = points - com[:, None, None, :]  # [2, 2, 2pt, 2]
+    n = normal[:, :, None, :]
+    tangent = _v(normal[..., 1], -normal[..., 0])
+    mb = inv_m[1:][:, None, None]
+    ib = inv_i[1:][:, None, None]
+    rnb = _cross(rb, n)
+    k_normal = mb + ib * rnb * rnb
+    rtb = _cross(rb, tangent[:, :, None, :])
+    k_tangent = mb + ib * rtb * rtb
+    normal_mass = _safe_div(1.0, k_normal)
+    tangent_mass = _safe_div(1.0, k_tangent)
+    k11 = k_normal[..., 0]
+    k22 = k_normal[..., 1]
+    k12 = mb[..., 0] + ib[..., 0] * rnb[..., 0] * rnb[..., 1]
+    det = k11 * k22 - k12 * k12
+    well = k11 * k11 < MAX_CONDITION_NUMBER * det
+    block = (m["count"] == 2) & well
+    count = jnp.where((m["count"] == 2) & ~well, 1, m["count"])
+    inv_det = _safe_div(1.0, det)
+    return dict(
+        normal=normal,
+        tangent=tangent,
+        rb=rb,
+        normal_mass=normal_mass,
+        tangent_mass=tangent_mass,
+        k11=k11,
+        k12=k12,
+        k22=k22,
+        nm11=inv_det * k22,
+        nm12=-inv_det * k12,
+        nm22=inv_det * k11,
+        block=block,
+        count=count,
+        friction=friction,
+    )
+
+
+def _solve_contact_velocity(v, w, cc, ni, ti, mb, ib):
+    """One sequential-impulse pass over one leg's contact slots (static ground).
+
+    v [2], w [], cc: this leg's constraints with slot axis first, ni/ti [slot, 2pt].
+    """
+    for slot in range(N_SLOTS):
+        n = cc["normal"][slot]
+        t = cc["tangent"][slot]
+        rb = cc["rb"][slot]
+        count = cc["count"][slot]
+        # friction first
+        new_ti = []
+        for j in range(2):
+            active = j < count
+            dv = v + _cross_sv(w, rb[j])
+            vt = _dot(dv, t)
+            lam = cc["tangent_mass"][slot, j] * (-vt)
+            max_f = cc["friction"] * ni[slot, j]
+            new = jnp.clip(ti[slot, j] + lam, -max_f, max_f)
+            lam = jnp.where(active, new - ti[slot, j], 0.0)
+            p = lam * t
+            v = v + mb * p
+            w = w + ib * _cross(rb[j], p)
+            new_ti.append(jnp.where(active, new, ti[slot, j]))
+        ti = ti.at[slot].set(jnp.stack(new_ti))
+        # normal, single point (also the reduced ill-conditioned case)
+        dv0 = v + _cross_sv(w, rb[0])
+        vn = _dot(dv0, n)
+        lam = -cc["normal_mass"][slot, 0] * vn
+        new0 = jnp.maximum(ni[slot, 0] + lam, 0.0)
+        single = count == 1
+        lam = jnp.where(single, new0 - ni[slot, 0], 0.0)
+        p = lam * n
+        v1 = v + mb * p
+        w1 = w + ib * _cross(rb[0], p)
+        # two-point block solver (b2ContactSolver's LCP cases)
+        a0, a1 = ni[slot, 0], ni[slot, 1]
+        dv_a = v + _cross_sv(w, rb[0])
+        dv_b = v + _cross_sv(w, rb[1])
+        b0 = _dot(dv_a, n) - (cc["k11"][slot] * a0 + cc["k12"][slot] * a1)
+        b1 = _dot(dv_b, n) - (cc["k12"][slot] * a0 + cc["k22"][slot] * a1)
+        x0 = -(cc["nm11"][slot] * b0 + cc["nm12"][slot] * b1)
+        x1 = -(cc["nm12"][slot] * b0 + cc["nm22"][slot] * b1)
+        case1 = (x0 >= 0.0) & (x1 >= 0.0)
+        y0 = -cc["normal_mass"][slot, 0] * b0
+        vn2 = cc["k12"][slot] * y0 + b1
+        case2 = (y0 >= 0.0) & (vn2 >= 0.0)
+        z1 = -cc["normal_mass"][slot, 1] * b1
+        vn1 = cc["k12"][slot] * z1 + b0
+        case3 = (z1 >= 0.0) & (vn1 >= 0.0)
+        case4 = (b0 >= 0.0) & (b1 >= 0.0)
+        sol0 = jnp.where(case1, x0, jnp.where(case2, y0, 0.0))
+        sol1 = jnp.where(case1, x1, jnp.where(case2, 0.0, jnp.where(case3, z1, 0.0)))
+        solved = case1 | case2 | case3 | case4
+        blk = cc["block"][slot] & solved
+        d0 = jnp.where(blk, sol0 - a0, 0.0)
+        d1 = jnp.where(blk, sol1 - a1, 0.0)
+        p0 = d0 * n
+        p1 = d1 * n
+        v2 = v + mb * (p0 + p1)
+        w2 = w + ib * (_cross(rb[0], p0) + _cross(rb[1], p1))
+        v = jnp.where(cc["block"][slot], v2, v1)
+        w = jnp.where(cc["block"][slot], w2, w1)
+        n0 = jnp.where(cc["block"][slot], jnp.where(blk, sol0, a0), jnp.where(single, new0, a0))
+        n1 = jnp.where(cc["block"][slot], jnp.where(blk, sol1, a1), a1)
+        ni = ni.at[slot].set(jnp.stack([n0, n1]))
+    return v, w, ni, ti
+
+
+def _solve_contact_position(com, ang, m, mb, ib, baumgarte):
+    """One position pass over one leg's contact slots; returns com, ang, min separation."""
+    min_sep = jnp.zeros((), F32)
+    lc = jnp.zeros((2,), F32)
+    for slot in range(N_SLOTS):
+        ms = jax.tree.map(lambda x, slot=slot: x[slot], m)
+        for j in range(2):
+            active = j < ms["count"]
+            normal, point, sep = _position_manifold(ms, j, com, ang, lc)
+            rb = point - com
+            min_sep = jnp.where(active, jnp.minimum(min_sep, sep), min_sep)
+            c = jnp.clip(baumgarte * (sep + LINEAR_SLOP), -MAX_LINEAR_CORRECTION, 0.0)
+            rnb = _cross(rb, normal)
+            k = mb + ib * rnb * rnb
+            impulse = jnp.where(active, _safe_div(-c, k), 0.0)
+            p = impulse * normal
+            com = com + mb * p
+            ang = ang + ib * _cross(rb, p)
+    return com, ang, min_sep
+
+
+# ----------------------------------------------------------------------------- joints
+
+
+def _joint_frames(params):
+    """Leg-local anchors [2, 2] and limits/motor speed per joint."""
+    away, down = params.leg_away, params.leg_down
+    anchor_b = jnp.asarray([[-away, down], [away, down]], F32)
+    lower = jnp.stack([params.leg0_lower, params.leg1_lower]).astype(F32)
+    upper = jnp.stack([params.leg0_upper, params.leg1_upper]).astype(F32)
+    speed = jnp.stack([-params.motor_speed, params.motor_speed]).astype(F32)
+    return anchor_b, lower, upper, speed
+
+
+def joint_reference_angles(params):
+    """Leg angle minus hull angle at which each joint angle is zero [2].
+
+    pybox2d's joint definition records the bodies' angles at creation (legs at
+    i * 0.05, hull at 0), so the joint angle is (leg - hull) - i * 0.05."""
+    return jnp.stack([-params.leg_init_angle, params.leg_init_angle]).astype(F32)
+
+
+def _joint_arms(hull_angle, leg_angle, params):
+    """rA (hull origin anchor minus hull centre), rB (leg anchor minus leg centre)."""
+    anchor_b, _, _, _ = _joint_frames(params)
+    lc = _hull_local_center(params)
+    ca, sa = jnp.cos(hull_angle), jnp.sin(hull_angle)
+    ra = _rot(ca, sa, -lc)
+    cb, sb = jnp.cos(leg_angle), jnp.sin(leg_angle)
+    rb = _rot(cb, sb, anchor_b)
+    return ra, rb
+
+
+def _joint_mass(ra, rb, ma, ia, mb, ib):
+    k11 = ma + mb + ra[..., 1] ** 2 * ia + rb[..., 1] ** 2 * ib
+    k12 = -ra[..., 1] * ra[..., 0] * ia - rb[..., 1] * rb[..., 0] * ib
+    k13 = -ra[..., 1] * ia - rb[..., 1] * ib
+    k22 = ma + mb + ra[..., 0] ** 2 * ia + rb[..., 0] ** 2 * ib
+    k23 = ra[..., 0] * ia + rb[..., 0] * ib
+    k33 = ia + ib + 0.0 * rb[..., 0]
+    return k11, k12, k13, k22, k23, k33
+
+
+def _solve22(k11, k12, k22, b):
+    det = _safe_div(1.0, k11 * k22 - k12 * k12)
+    return _v(det * (k22 * b[..., 0] - k12 * b[..., 1]), det * (k11 * b[..., 1] - k12 * b[..., 0]))
+
+
+def _solve33(k, b):
+    k11, k12, k13, k22, k23, k33 = k
+    ex = jnp.stack([k11, k12, k13], -1)
+    ey = jnp.stack([k12, k22, k23], -1)
+    ez = jnp.stack([k13, k23, k33], -1)
+    det = _safe_div(1.0, jnp.sum(ex * jnp.cross(ey, ez), -1))
+    x = det * jnp.sum(b * jnp.cross(ey, ez), -1)
+    y = det * jnp.sum(ex * jnp.cross(b, ez), -1)
+    z = det * jnp.sum(ex * jnp.cross(ey, b), -1)
+    return x, y, z
+
+
+def _solve_joint_velocity(j, va, wa, vb, wb, jc, impulse, motor_impulse, max_motor):
+    """One revolute joint: motor, then limit (3x3 with the point) or the point alone."""
+    ra, rb = jc["ra"][j], jc["rb"][j]
+    ma, ia, mb, ib = jc["ma"], jc["ia"], jc["mb"], jc["ib"]
+    k = tuple(x[j] for x in jc["k"])
+    state = jc["limit_state"][j]
+    old = motor_impulse[j]
+    if jc["block_motor"]:
+        # Motor and point constraint solved together (3x3), then the motor impulse
+        # clamped to its budget and the point re-solved with it fixed. Same fixed point
+        # as Box2D's motor-then-point sweeps, which converge slowly here (a light leg
+        # on a heavy hull), so far fewer iterations reach Box2D's 180-iteration answer.
+        cdot1 = vb + _cross_sv(wb, rb) - va - _cross_sv(wa, ra)
+        x, y, z = _solve33(k, jnp.concatenate([cdot1, (wb - wa - jc["speed"][j])[None]]))
+        new = jnp.clip(old - z, -max_motor, max_motor)
+        dz = new - old
+        reduced = _solve22(k[0], k[1], k[3], -cdot1 - dz * _v(k[2], k[4]))
+        free = jnp.abs(old - z) <= max_motor
+        pxy = jnp.where(free, -_v(x, y), reduced)
+        motor_impulse = motor_impulse.at[j].set(new)
+        impulse = impulse.at[j, :2].add(pxy)
+        va = va - ma * pxy
+        wa = wa - ia * (_cross(ra, pxy) + dz)
+        vb = vb + mb * pxy
+        wb = wb + ib * (_cross(rb, pxy) + dz)
+    else:
+        # motor (b2RevoluteJoint: angular only, torque budget dt * maxMotorTorque)
+        cdot = wb - wa - jc["speed"][j]
+        imp = -jc["motor_mass"][j] * cdot
+        new = jnp.clip(old + imp, -max_motor, max_motor)
+        imp = new - old
+        motor_impulse = motor_impulse.at[j].set(new)
+        wa = wa - ia * imp
+        wb = wb + ib * imp
+    # limit + point
+    cdot1 = vb + _cross_sv(wb, rb) - va - _cross_sv(wa, ra)
+    cdot2 = wb - wa
+    x, y, z = _solve33(k, jnp.concatenate([cdot1, cdot2[None]]))
+    full = -jnp.stack([x, y, z])
+    iz = impulse[j, 2]
+    new_z = iz + full[2]
+    clamp = jnp.where(state == LIMIT_LOWER, new_z < 0.0, new_z > 0.0)
+    rhs = -cdot1 + iz * _v(k[2], k[4])
+    reduced = _solve22(k[0], k[1], k[3], rhs)
+    lim_imp = jnp.where(clamp, jnp.stack([reduced[0], reduced[1], -iz]), full)
+    # point alone (limit inactive)
+    pt = _solve22(k[0], k[1], k[3], -cdot1)
+    pt_imp = jnp.stack([pt[0], pt[1], jnp.zeros((), F32)])
+    limited = state != LIMIT_INACTIVE
+    d = jnp.where(limited, lim_imp, pt_imp)
+    impulse = impulse.at[j].set(impulse[j] + d)
+    p = d[:2]
+    va = va - ma * p
+    wa = wa - ia * (_cross(ra, p) + d[2])
+    vb = vb + mb * p
+    wb = wb + ib * (_cross(rb, p) + d[2])
+    return va, wa, vb, wb, impulse, motor_impulse
+
+
+def _solve_joint_position(j, ca, aa, cb, ab, state, motor_mass, params, ma, ia, mb, ib):
+    """One revolute joint's position pass: limit, then point. Returns okay flag too."""
+    _, lower, upper, _ = _joint_frames(params)
+    angle = ab - aa - joint_reference_angles(params)[j]
+    c_low = angle - lower[j]
+    c_up = angle - upper[j]
+    c = jnp.where(
+        state == LIMIT_LOWER,
+        jnp.clip(c_low + ANGULAR_SLOP, -MAX_ANGULAR_CORRECTION, 0.0),
+        jnp.clip(c_up - ANGULAR_SLOP, 0.0, MAX_ANGULAR_CORRECTION),
+    )
+    ang_err = jnp.where(state == LIMIT_LOWER, -c_low, jnp.where(state == LIMIT_UPPER, c_up, 0.0))
+    limit_imp = jnp.where(state != LIMIT_INACTIVE, -motor_mass * c, 0.0)
+    aa = aa - ia * limit_imp
+    ab = ab + ib * limit_imp
+    ra, rb = _joint_arms(aa, ab, params)
+    ra, rb = ra, rb[j]
+    cvec = cb + rb - ca - ra
+    pos_err = jnp.sqrt(_dot(cvec, cvec))
+    k11 = ma + mb + ia * ra[1] ** 2 + ib * rb[1] ** 2
+    k12 = -ia * ra[0] * ra[1] - ib * rb[0] * rb[1]
+    k22 = ma + mb + ia * ra[0] ** 2 + ib * rb[0] ** 2
+    imp = -_solve22(k11, k12, k22, cvec)
+    ca = ca - ma * imp
+    aa = aa - ia * _cross(ra, imp)
+    cb = cb + mb * imp
+    ab = ab + ib * _cross(rb, imp)
+    okay = (pos_err <= LINEAR_SLOP) & (ang_err <= ANGULAR_SLOP)
+    return ca, aa, cb, ab, okay
+
+
+# ----------------------------------------------------------------------------- the step
+
+
+def _loop_until_done(n, body, init):
+    """Up to n calls of body(i, carry) while carry[-1] (a done flag) is False.
+
+    Box2D leaves its position iterations as soon as the constraints are solved; under
+    vmap the batch loops until every env is done (finished envs are masked by body)."""
+    if n == 0:
+        return init
+
+    def cond(ic):
+        i, carry = ic
+        return (i < n) & ~carry[-1]
+
+    def step_fn(ic):
+        i, carry = ic
+        return i + 1, body(i, carry)
+
+    return jax.lax.while_loop(cond, step_fn, (jnp.zeros((), jnp.int32), init))[1]
+
+
+def _loop(n, body, init, unroll):
+    if n == 0:
+        return init
+    if unroll:
+        x = init
+        for i in range(n):
+            x = body(i, x)
+        return x
+    return jax.lax.fori_loop(0, n, body, init)
+
+
+def _step_in_air(bodies, mem, params, vel_iters, pos_iters, unroll):
+    """`step` for a world whose bodies cannot reach the ground: joints only."""
+    dt = jnp.asarray(params.dt, F32)
+    inv_m, inv_i = mass_props(params)
+    _, lower, upper, speed = _joint_frames(params)
+    g = _v(jnp.asarray(params.gravity_x, F32), jnp.asarray(params.gravity_y, F32))
+    vel = bodies.vel + dt * g[None, :]
+    w = bodies.angvel
+    vel, w, impulse, motor_impulse, new_state, motor_mass, jc = _joints_init(
+        bodies, mem, vel, w, params, inv_m, inv_i, lower, upper, speed
+    )
+    ma, ia, mb, ib = inv_m[0], inv_i[0], inv_m[1], inv_i[1]
+    max_motor = dt * jnp.asarray(params.motor_torque, F32)
+
+    def vel_iter(_, carry):
+        vel, w, impulse, motor_impulse = carry
+        va, wa = vel[0], w[0]
+        legs_v, legs_w = [vel[1], vel[2]], [w[1], w[2]]
+        for j in (1, 0):
+            va, wa, legs_v[j], legs_w[j], impulse, motor_impulse = _solve_joint_velocity(
+                j, va, wa, legs_v[j], legs_w[j], jc, impulse, motor_impulse, max_motor
+            )
+        vel = jnp.stack([va, legs_v[0], legs_v[1]])
+        w = jnp.stack([wa, legs_w[0], legs_w[1]])
+        return vel, w, impulse, motor_impulse
+
+    vel, w, impulse, motor_impulse = _loop(
+        vel_iters, vel_iter, (vel, w, impulse, motor_impulse), unroll
+    )
+    vel, w, com, ang = _integrate(bodies, vel, w, dt)
+
+    def pos_iter(_, carry):
+        com, ang, done = carry
+        new_com, new_ang, joints_ok = _joints_position(
+            com, ang, new_state, motor_mass, params, ma, ia, mb, ib
+        )
+        com = jnp.where(done, com, new_com)
+        ang = jnp.where(done, ang, new_ang)
+        return com, ang, done | joints_ok
+
+    com, ang, solved = _loop_until_done(pos_iters, pos_iter, (com, ang, jnp.zeros((), bool)))
+    vel, w, sleep_time, asleep = _sleep(vel, w, mem.sleep_time, solved, dt)
+    new_mem = mem.replace(
+        joint_impulse=impulse,
+        motor_impulse=motor_impulse,
+        limit_state=new_state,
+        sleep_time=sleep_time,
+        awake=~asleep,
+    )
+    return Bodies(com=com, angle=ang, vel=vel, angvel=w), new_mem
+
+
+def _joints_init(bodies, mem, vel, w, params, inv_m, inv_i, lower, upper, speed):
+    """Joint limit states, effective masses and warm start (b2RevoluteJoint)."""
+    ra, rb = _joint_arms(bodies.angle[0], bodies.angle[1:], params)  # ra [2], rb [2, 2]
+    ma, ia, mb, ib = inv_m[0], inv_i[0], inv_m[1], inv_i[1]
+    k = _joint_mass(ra[None, :], rb, ma, ia, mb, ib)
+    joint_angle = bodies.angle[1:] - bodies.angle[0] - joint_reference_angles(params)
+    new_state = jnp.where(
+        joint_angle <= lower,
+        LIMIT_LOWER,
+        jnp.where(joint_angle >= upper, LIMIT_UPPER, LIMIT_INACTIVE),
+    ).astype(jnp.int32)
+    impulse = mem.joint_impulse
+    keep_z = (new_state == mem.limit_state) & (new_state != LIMIT_INACTIVE)
+    impulse = impulse.at[:, 2].set(jnp.where(keep_z, impulse[:, 2], 0.0))
+    motor_impulse = mem.motor_impulse
+    motor_mass = _safe_div(1.0, ia + ib) * jnp.ones((2,), F32)
+    for j in range(2):
+        p = impulse[j, :2]
+        vel = vel.at[0].add(-ma * p)
+        w = w.at[0].add(-ia * (_cross(ra, p) + motor_impulse[j] + impulse[j, 2]))
+        vel = vel.at[1 + j].add(mb * p)
+        w = w.at[1 + j].add(ib * (_cross(rb[j], p) + motor_impulse[j] + impulse[j, 2]))
+    jc = dict(
+        ra=jnp.stack([ra, ra]),
+        rb=rb,
+        ma=ma,
+        ia=ia,
+        mb=mb,
+        ib=ib,
+        k=k,
+        limit_state=new_state,
+        speed=speed,
+        motor_mass=motor_mass,
+        block_motor=params.block_motor,
+    )
+    return vel, w, impulse, motor_impulse, new_state, motor_mass, jc
+
+
+def _integrate(bodies, vel, w, dt):
+    """Positions from velocities, with Box2D's per-step translation/rotation caps."""
+    trans = dt * vel
+    t2 = _dot(trans, trans)
+    vel = jnp.where(
+        (t2 > MAX_TRANSLATION**2)[:, None],
+        vel * (MAX_TRANSLATION / jnp.sqrt(jnp.maximum(t2, 1e-12)))[:, None],
+        vel,
+    )
+    rot = dt * w
+    w = jnp.where(rot * rot > MAX_ROTATION**2, w * (MAX_ROTATION / jnp.abs(rot)), w)
+    return vel, w, bodies.com + dt * vel, bodies.angle + dt * w
+
+
+def _joints_position(com, ang, limit_state, motor_mass, params, ma, ia, mb, ib):
+    """One position pass over both joints (leg 1's first, Box2D's island order)."""
+    joints_ok = jnp.ones((), bool)
+    for j in (1, 0):
+        ca, aa, cb, ab, ok = _solve_joint_position(
+            j, com[0], ang[0], com[1 + j], ang[1 + j], limit_state[j], motor_mass[j],
+            params, ma, ia, mb, ib,
+        )  # fmt: skip
+        com = com.at[0].set(ca).at[1 + j].set(cb)
+        ang = ang.at[0].set(aa).at[1 + j].set(ab)
+        joints_ok = joints_ok & ok
+    return com, ang, joints_ok
+
+
+def _sleep(vel, w, sleep_time, position_solved, dt):
+    """Box2D's island sleep rule; a sleeping island has zero velocities."""
+    slow = (w * w <= ANGULAR_SLEEP_TOLERANCE**2) & (_dot(vel, vel) <= LINEAR_SLEEP_TOLERANCE**2)
+    sleep_time = jnp.where(slow, sleep_time + dt, 0.0)
+    asleep = (jnp.min(sleep_time) >= TIME_TO_SLEEP) & position_solved
+    vel = jnp.where(asleep, 0.0, vel)
+    w = jnp.where(asleep, 0.0, w)
+    sleep_time = jnp.where(asleep, 0.0, sleep_time)
+    return vel, w, sleep_time, asleep
+
+
+def step(
+    bodies,
+    mem,
+    terrain,
+    params,
+    velocity_iterations=None,
+    position_iterations=None,
+    with_contacts=True,
+):
+    """One Box2D world step of dt. Returns (bodies, memory).
+
+    with_contacts=False (static) skips the ground entirely (narrow phase, contact
+    constraints, continuous collision): valid only while no body can be within reach
+    of the terrain, as in reset's own step, high above it."""
+    dt = jnp.asarray(params.dt, F32)
+    vel_iters = params.velocity_iterations if velocity_iterations is None else velocity_iterations
+    pos_iters = params.position_iterations if position_iterations is None else position_iterations
+    unroll = params.unroll_loops
+    inv_m, inv_i = mass_props(params)
+    friction = jnp.sqrt(jnp.asarray(params.leg_friction * params.ground_friction, F32))
+    anchor_b, lower, upper, speed = _joint_frames(params)
+    del anchor_b
+
+    # 1. narrow phase on the positions the previous step left; events
+    if not with_contacts:
+        return _step_in_air(bodies, mem, params, vel_iters, pos_iters, unroll)
+    segs, m = _collide_legs(bodies, terrain, params)
+    touching = m["count"] > 0  # [2, 2]
+    seg_touch = _segment_mask(segs, touching)
+    began = jnp.any(seg_touch & ~mem.leg_touching, axis=1)
+    ended = jnp.any(mem.leg_touching & ~seg_touch, axis=1)
+    leg_contact = (mem.leg_contact | began) & ~ended
+    hull_v, hull_n, _, _ = shapes(params)
+    hull_lc = _hull_local_center(params)
+    hull_touch = (
+        polygon_separation(bodies.com[0], bodies.angle[0], hull_lc, hull_v, hull_n, terrain)
+        <= TOTAL_RADIUS
+    )
+
+    # 2. gravity
+    g = _v(jnp.asarray(params.gravity_x, F32), jnp.asarray(params.gravity_y, F32))
+    vel = bodies.vel + dt * g[None, :]
+    w = bodies.angvel
+
+    # 3. velocity constraints
+    ni, ti = _match_warm_start(mem, segs, m)
+    cc = _contact_constraints(bodies, m, inv_m, inv_i, friction)
+    # warm start contacts
+    for leg in range(2):
+        for slot in range(N_SLOTS):
+            p = (
+                ni[leg, slot][:, None] * cc["normal"][leg, slot][None, :]
+                + ti[leg, slot][:, None] * cc["tangent"][leg, slot][None, :]
+            )  # [2pt, 2]
+            act = (jnp.arange(2) < m["count"][leg, slot])[:, None]
+            p = jnp.where(act, p, 0.0)
+            vel = vel.at[1 + leg].add(inv_m[1 + leg] * jnp.sum(p, 0))
+            w = w.at[1 + leg].add(inv_i[1 + leg] * jnp.sum(_cross(cc["rb"][leg, slot], p)))
+    # joints: limit states and warm start
+    vel, w, impulse, motor_impulse, new_state, motor_mass, jc = _joints_init(
+        bodies, mem, vel, w, params, inv_m, inv_i, lower, upper, speed
+    )
+    ma, ia, mb, ib = inv_m[0], inv_i[0], inv_m[1], inv_i[1]
+    max_motor = dt * jnp.asarray(params.motor_torque, F32)
+    cc_v = dict(cc, friction=jnp.full((2,), friction, F32))
+
+    def vel_iter(_, carry):
+        vel, w, impulse, motor_impulse, ni, ti = carry
+        va, wa = vel[0], w[0]
+        legs_v = [vel[1], vel[2]]
+        legs_w = [w[1], w[2]]
+        for j in (1, 0):  # Box2D's island order: the joint of leg 1 first
+            va, wa, legs_v[j], legs_w[j], impulse, motor_impulse = _solve_joint_velocity(
+                j, va, wa, legs_v[j], legs_w[j], jc, impulse, motor_impulse, max_motor
+            )
+        lv, lw, ni, ti = jax.vmap(_solve_contact_velocity, in_axes=(0, 0, 0, 0, 0, None, None))(
+            jnp.stack(legs_v), jnp.stack(legs_w), cc_v, ni, ti, mb, ib
+        )
+        legs_v = [lv[0], lv[1]]
+        legs_w = [lw[0], lw[1]]
+        vel = jnp.stack([va, legs_v[0], legs_v[1]])
+        w = jnp.stack([wa, legs_w[0], legs_w[1]])
+        return vel, w, impulse, motor_impulse, ni, ti
+
+    # Box2D sweeps joints then contacts `vel_iters` times. Contacts only act on legs
+    # with manifold points, so the first sweeps may skip them when `contact_iters` is
+    # smaller: in free flight this is exactly Box2D's scheme, on the ground the joints
+    # start the contact sweeps close to their solution.
+    contact_iters = min(params.contact_iterations, vel_iters)
+
+    def joint_iter(_, carry):
+        vel, w, impulse, motor_impulse = carry
+        va, wa = vel[0], w[0]
+        legs_v, legs_w = [vel[1], vel[2]], [w[1], w[2]]
+        for j in (1, 0):
+            va, wa, legs_v[j], legs_w[j], impulse, motor_impulse = _solve_joint_velocity(
+                j, va, wa, legs_v[j], legs_w[j], jc, impulse, motor_impulse, max_motor
+            )
+        return (
+            jnp.stack([va, legs_v[0], legs_v[1]]),
+            jnp.stack([wa, legs_w[0], legs_w[1]]),
+            (impulse),
+            motor_impulse,
+        )
+
+    vel, w, impulse, motor_impulse = _loop(
+        vel_iters - contact_iters, joint_iter, (vel, w, impulse, motor_impulse), unroll
+    )
+    vel, w, impulse, motor_impulse, ni, ti = _loop(
+        contact_iters, vel_iter, (vel, w, impulse, motor_impulse, ni, ti), unroll
+    )
+
+    # 4. integrate positions with Box2D's per-step caps
+    vel, w, com, ang = _integrate(bodies, vel, w, dt)
+
+    # 5. position constraints, with Box2D's early exit
+    def pos_iter(_, carry):
+        com, ang, done = carry
+        new_com, new_ang = com, ang
+        c_l, a_l, s_l = jax.vmap(_solve_contact_position, in_axes=(0, 0, 0, None, None, None))(
+            com[1:], ang[1:], m, mb, ib, BAUMGARTE
+        )
+        new_com = new_com.at[1:].set(c_l)
+        new_ang = new_ang.at[1:].set(a_l)
+        min_sep = jnp.min(s_l)
+        contacts_ok = min_sep >= -3.0 * LINEAR_SLOP
+        new_com, new_ang, joints_ok = _joints_position(
+            new_com, new_ang, new_state, motor_mass, params, ma, ia, mb, ib
+        )
+        com = jnp.where(done, com, new_com)
+        ang = jnp.where(done, ang, new_ang)
+        done = done | (contacts_ok & joints_ok)
+        return com, ang, done
+
+    com, ang, position_solved = _loop_until_done(
+        pos_iters, pos_iter, (com, ang, jnp.zeros((), bool))
+    )
+
+    # 6. sleep
+    vel, w, sleep_time, falls_asleep = _sleep(vel, w, mem.sleep_time, position_solved, dt)
+
+    new_bodies = Bodies(com=com, angle=ang, vel=vel, angvel=w)
+
+    # 7. continuous collision of the legs against the ground, and the hull's TOI touch
+    new_bodies, toi_touch = _leg_time_of_impact(
+        bodies, new_bodies, terrain, params, inv_m, inv_i, friction, vel_iters, unroll
+    )
+    toi_touch = toi_touch & ~falls_asleep
+    seg_touch = seg_touch | toi_touch
+    leg_contact = leg_contact | jnp.any(toi_touch & ~mem.leg_touching, axis=1)
+    hull_v, hull_n, _, _ = shapes(params)
+    hull_lc = _hull_local_center(params)
+    hull_sep = polygon_separation(
+        new_bodies.com[0], new_bodies.angle[0], hull_lc, hull_v, hull_n, terrain
+    )
+    hull_deep = (hull_sep < TOI_TARGET + TOI_TOLERANCE) & ~falls_asleep
+
+    new_mem = SolverMemory(
+        joint_impulse=impulse,
+        motor_impulse=motor_impulse,
+        limit_state=new_state,
+        contact_segment=jnp.where(m["count"] > 0, segs, -1),
+        contact_id=m["ids"],
+        normal_impulse=ni,
+        tangent_impulse=ti,
+        leg_touching=seg_touch,
+        leg_contact=leg_contact,
+        hull_touching=mem.hull_touching | hull_touch | hull_deep,
+        sleep_time=sleep_time,
+        awake=~falls_asleep,
+    )
+    return new_bodies, new_mem
+
+
+def polygon_separation(com, angle, local_center, local_v, local_n, terrain):
+    """Smallest SAT separation [] of a body's core polygon from its candidate segments.
+
+    The largest separation over the candidate axes (edge normal, polygon normals) of a
+    segment and a convex polygon: their distance when the closest features are a vertex
+    and a face, a lower bound otherwise. Box2D's manifold has points exactly when this
+    is within the two skins (0.02) and the clipped incident face survives."""
+    c, s, origin = body_frame(com, angle, local_center)
+    verts = origin[None, :] + _rot(c, s, local_v)  # [n, 2]
+    norms = _rot(c, s, local_n)
+    seg = candidate_segments(jnp.min(verts[:, 0]), jnp.max(verts[:, 0]))
+    v1, v2 = segment_endpoints(terrain, seg)  # [2, 2]
+    edge = v2 - v1
+    edge = edge / jnp.linalg.norm(edge, axis=-1, keepdims=True)
+    n1 = _v(edge[..., 1], -edge[..., 0])  # [2 seg, 2]
+    d = _dot(n1[:, None, :], verts[None, :, :] - v1[:, None, :])  # [seg, vert]
+    edge_sep = jnp.maximum(jnp.min(d, -1), jnp.min(-d, -1))
+    dn = -norms[None, :, :]
+    s1 = _dot(dn, verts[None] - v1[:, None, :])
+    s2 = _dot(dn, verts[None] - v2[:, None, :])
+    poly_sep = jnp.max(jnp.minimum(s1, s2), -1)
+    return jnp.min(jnp.maximum(edge_sep, poly_sep))
+
+
+def _leg_time_of_impact(start, end, terrain, params, inv_m, inv_i, friction, vel_iters, unroll):
+    """Box2D's SolveTOI for each leg that would end the step too deep in the ground.
+
+    The leg is moved back along its sweep (linear in centre and angle) to where its
+    core separation reaches the TOI target, pushed out with the TOI Baumgarte, its
+    contact velocities solved without warm starting (the joint is not part of the TOI
+    island, as in Box2D), then integrated over the rest of the step.
+    Returns (bodies, touching [2, 10] per leg and segment from the TOI update).
+    """
+    dt = jnp.asarray(params.dt, F32)
+    _, _, leg_v, leg_n = shapes(params)
+    lc = jnp.zeros((2,), F32)
+    mb, ib = inv_m[1], inv_i[1]
+    target = TOI_TARGET
+
+    def one_leg(c0, a0, c1, a1, v, w):
+        def sep_at(t):
+            return polygon_separation(
+                c0 + t * (c1 - c0), a0 + t * (a1 - a0), lc, leg_v, leg_n, terrain
+            )
+
+        s_start, s_end = sep_at(0.0), sep_at(1.0)
+        need = (s_end < target + TOI_TOLERANCE) & (s_start >= target + TOI_TOLERANCE)
+
+        def secant(_, carry):  # root of sep(t) = target; the sweep is nearly linear
+            lo, s_lo, hi, s_hi = carry
+            t = jnp.clip(lo + (s_lo - target) * _safe_div(hi - lo, s_lo - s_hi), lo, hi)
+            s_t = sep_at(t)
+            below = s_t < target
+            return (
+                jnp.where(below, lo, t),
+                jnp.where(below, s_lo, s_t),
+                jnp.where(below, t, hi),
+                jnp.where(below, s_t, s_hi),
+            )
+
+        one = jnp.ones((), F32)
+        lo, s_lo, hi, s_hi = jax.lax.fori_loop(
+            0, params.toi_root_iterations, secant, (0.0 * one, s_start, one, s_end)
+        )
+        alpha = jnp.clip(lo + (s_lo - target) * _safe_div(hi - lo, s_lo - s_hi), lo, hi)
+        c = c0 + alpha * (c1 - c0)
+        a = a0 + alpha * (a1 - a0)
+        cs, sn = jnp.cos(a), jnp.sin(a)
+        wv = c[None, :] + _rot(cs, sn, leg_v)
+        seg = candidate_segments(jnp.min(wv[:, 0]), jnp.max(wv[:, 0]))
+        v1, v2 = segment_endpoints(terrain, seg)
+        m = jax.vmap(collide_edge_polygon, in_axes=(0, 0, None, None, None, None, None))(
+            v1, v2, leg_v, leg_n, lc, c, a
+        )
+        has_points = m["count"] > 0
+        need = need & jnp.any(has_points)
+
+        # TOI position correction (Box2D: up to 20 passes, stop at -1.5 slop)
+        def push_out(_, carry):
+            cc, aa, ok = carry
+            nc, na, ms = _solve_contact_position(cc, aa, m, mb, ib, TOI_BAUMGARTE)
+            return jnp.where(ok, cc, nc), jnp.where(ok, aa, na), ok | (ms >= -1.5 * LINEAR_SLOP)
+
+        cc, aa, _ = _loop(
+            params.toi_position_iterations, push_out, (c, a, jnp.zeros((), bool)), False
+        )
+        # velocity solve of the leg's contacts alone, no warm start
+        tmp = Bodies(
+            com=jnp.stack([cc, cc, cc]),
+            angle=jnp.stack([aa, aa, aa]),
+            vel=jnp.zeros((3, 2), F32),
+            angvel=jnp.zeros((3,), F32),
+        )
+        m2 = jax.tree.map(lambda x: jnp.stack([x, x]), m)
+        ccon = _contact_constraints(tmp, m2, inv_m, inv_i, friction)
+        ccon = jax.tree.map(lambda x: x[0] if jnp.ndim(x) else x, ccon)
+        zeros = jnp.zeros((N_SLOTS, 2), F32)
+
+        def body(_, carry):
+            v, w, ni, ti = carry
+            return _solve_contact_velocity(v, w, ccon, ni, ti, mb, ib)
+
+        v2_, w2_, _, _ = _loop(params.toi_velocity_iterations, body, (v, w, zeros, zeros), False)
+        h = (1.0 - alpha) * dt
+        touch = jnp.any((seg[:, None] == jnp.arange(N_SEGMENTS)) & (has_points & need)[:, None], 0)
+        return (
+            jnp.where(need, cc + h * v2_, c1),
+            jnp.where(need, aa + h * w2_, a1),
+            jnp.where(need, v2_, v),
+            jnp.where(need, w2_, w),
+            touch,
+        )
+
+    com, ang, vel, w, touch = jax.vmap(one_leg)(
+        start.com[1:], start.angle[1:], end.com[1:], end.angle[1:], end.vel[1:], end.angvel[1:]
+    )
+    new = Bodies(
+        com=end.com.at[1:].set(com),
+        angle=end.angle.at[1:].set(ang),
+        vel=end.vel.at[1:].set(vel),
+        angvel=end.angvel.at[1:].set(w),
+    )
+    return new, touch
