@@ -15,7 +15,9 @@ The run folder also holds `config.yaml`, the resolved config.
 - A non-finite loss stops the run with exit code 3, naming the update and the metric;
   the last good checkpoint is kept (nothing is saved from the bad chunk).
 - SIGINT (Ctrl-C) finishes the running chunk, saves a checkpoint and exits with 130.
-- Config problems exit with code 2 before anything is compiled.
+- Config problems exit with code 2 before anything is compiled; an unusable checkpoint
+  with 4; an I/O error (unwritable run folder, disk full) with 5, keeping the last good
+  checkpoint.
 """
 
 from __future__ import annotations
@@ -144,6 +146,12 @@ def run(
     if resume and ckpt.latest(ckpt_dir) is None:
         raise ckpt.CheckpointError(f"--resume: no checkpoint in {ckpt_dir}")
 
+    # an unwritable run folder fails here, before anything is compiled (OSError -> exit 5)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if not resume and metrics_path.exists():
+        # lines of an earlier start that never reached a checkpoint (it was killed):
+        # this fresh start replaces them rather than appending after them
+        metrics_path.unlink()
     d = config_lib.derived(config)
     trainer = crppo.make_trainer(config)  # builds pilot (reads model files) before compiling
     key = jax.random.PRNGKey(config.seed)
@@ -156,8 +164,7 @@ def run(
         )
     else:
         state = trainer.init(key)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    config_lib.save(config, run_dir / "config.yaml")
+    config_lib.save(config, run_dir / "config.yaml")  # after restore: a refusal changes nothing
 
     writer = None
     if config.log.tensorboard:
@@ -253,12 +260,20 @@ def run(
     return state, exit_code
 
 
+DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "lunar_default.yaml"
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m rsajax.train",
         description="Train a residual copilot with constrained PPO (Schaff & Walter 2020).",
     )
-    p.add_argument("--config", help="YAML preset (configs/*.yaml); defaults when omitted")
+    p.add_argument(
+        "--config",
+        default=str(DEFAULT_CONFIG),
+        help="YAML preset (configs/*.yaml); default: configs/lunar_default.yaml, which needs "
+        "nothing but the repository",
+    )
     p.add_argument(
         "--set",
         action="append",
@@ -266,7 +281,11 @@ def _parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="override a config key, e.g. --set total_steps=1e6 --set ppo.lr=3e-4",
     )
-    p.add_argument("--run-dir", required=True, help="folder for metrics, events, checkpoints")
+    p.add_argument(
+        "--run-dir",
+        default="runs/default",
+        help="folder for metrics, events, checkpoints (default: runs/default)",
+    )
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     p.add_argument("--print-config", action="store_true", help="print the resolved config, exit")
     return p
@@ -294,6 +313,13 @@ def main(argv: list[str] | None = None) -> int:
     except CheckpointError as err:
         print(f"checkpoint error: {err}", file=sys.stderr)
         return 4
+    except OSError as err:  # unwritable run folder, disk full, ...
+        print(
+            f"i/o error: {err}; the last good checkpoint (if any) is kept, continue with "
+            "--resume once the problem is fixed",
+            file=sys.stderr,
+        )
+        return 5
     return code
 
 
