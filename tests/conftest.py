@@ -1,0 +1,25 @@
+"""Test-session set-up shared by every test module.
+
+The lunar world's step takes minutes to compile on a 2-core machine, and many tests
+compile the same computation (one env's step, a vmapped rollout). JAX's persistent
+compilation cache lets every test after the first reuse it, within a run and across
+runs on the same machine; its key covers the computation, the jax version and the
+flags, so a hit is always the same program. RSAJAX_TEST_JAX_CACHE moves it (or set it
+to an empty string to turn it off).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import jax
+
+_cache = os.environ.get(
+    "RSAJAX_TEST_JAX_CACHE", str(Path.home() / ".cache" / "rsajax" / "jax-test-cache")
+)
+if _cache:
+    Path(_cache).mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", _cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
