@@ -48,6 +48,7 @@ __all__ = [
 
 LATEST = "LATEST"
 PREFIX = "update_"
+FORMAT_VERSION = 1
 # keys a resumed run may change without changing what is being trained
 RESUMABLE_KEYS = ("total_steps", "log")
 
@@ -133,7 +134,10 @@ def latest(ckpt_dir: str | Path) -> Path | None:
     ckpt_dir = Path(ckpt_dir)
     pointer = ckpt_dir / LATEST
     if not pointer.is_file():
-        return None
+        # a kill between renaming the first checkpoint into place and writing LATEST:
+        # that checkpoint is complete (meta.json is written before the rename), use it
+        found = list_checkpoints(ckpt_dir)
+        return found[-1] if found else None
     name = pointer.read_text().strip()
     path = ckpt_dir / name
     if not path.is_dir():
@@ -155,16 +159,38 @@ def save(
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     name = f"{PREFIX}{int(update):08d}"
     final = ckpt_dir / name
+    # temp folders of saves that were killed (another pid) would otherwise pile up
+    for stale in ckpt_dir.glob(f"{PREFIX}*.tmp-*"):
+        shutil.rmtree(stale, ignore_errors=True)
     tmp = ckpt_dir / f"{name}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
+    try:
+        _write_folder(tmp, state, config, update, env_steps, extra)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)  # disk full etc.: leave nothing half-written
+        raise
+    if final.exists():  # re-saving the same update (e.g. SIGINT right after a save)
+        shutil.rmtree(final)
+    os.rename(tmp, final)
+    pointer_tmp = ckpt_dir / f"{LATEST}.tmp-{os.getpid()}"
+    try:
+        pointer_tmp.write_text(name + "\n")
+        os.replace(pointer_tmp, ckpt_dir / LATEST)
+    finally:
+        pointer_tmp.unlink(missing_ok=True)
+    for old in list_checkpoints(ckpt_dir)[:-keep]:
+        if old.name != name:
+            shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def _write_folder(tmp: Path, state, config, update: int, env_steps: int, extra) -> None:
     tmp.mkdir()
     leaves, table = _leaf_table(state)
     ocp, checkpointer = _checkpointer()
     checkpointer.save(tmp / "state", args=ocp.args.StandardSave(_as_tree(leaves)))
     meta = {
         "format": "rsajax-train-checkpoint",
-        "version": 1,
+        "version": FORMAT_VERSION,
         "update": int(update),
         "env_steps": int(env_steps),
         "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -175,18 +201,9 @@ def save(
         "sha256": _digest(leaves),
         "extra": extra or {},
     }
-    (tmp / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
     config_lib.save(config, tmp / "config.yaml")
-    if final.exists():  # re-saving the same update (e.g. SIGINT right after a save)
-        shutil.rmtree(final)
-    os.rename(tmp, final)
-    pointer_tmp = ckpt_dir / f"{LATEST}.tmp-{os.getpid()}"
-    pointer_tmp.write_text(name + "\n")
-    os.replace(pointer_tmp, ckpt_dir / LATEST)
-    for old in list_checkpoints(ckpt_dir)[:-keep]:
-        if old.name != name:
-            shutil.rmtree(old, ignore_errors=True)
-    return final
+    # meta.json last: list_checkpoints counts a folder as complete only when it has one
+    (tmp / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
 
 
 def _config_differences(saved: dict, current: dict, prefix: str = "") -> list[str]:
@@ -211,8 +228,16 @@ def read_meta(path: str | Path) -> dict:
         meta = json.loads(meta_path.read_text())
     except (OSError, ValueError) as err:
         raise CheckpointError(f"checkpoint {path}: meta.json unreadable ({err})") from err
-    if meta.get("format") != "rsajax-train-checkpoint":
+    if not isinstance(meta, dict) or meta.get("format") != "rsajax-train-checkpoint":
         raise CheckpointError(f"checkpoint {path}: not an rsajax training checkpoint")
+    for field, kind in (("config", dict), ("leaves", list), ("sha256", str), ("update", int)):
+        if not isinstance(meta.get(field), kind):
+            raise CheckpointError(f"checkpoint {path}: meta.json has no valid {field!r}")
+    if meta.get("version") != FORMAT_VERSION:
+        raise CheckpointError(
+            f"checkpoint {path}: format version {meta.get('version')!r}, this code reads "
+            f"{FORMAT_VERSION} (written by commit {meta.get('git_commit')}, now {git_commit()})"
+        )
     return meta
 
 
@@ -230,11 +255,19 @@ def restore(path: str | Path, template: Any, config: config_lib.TrainConfig) -> 
         )
     template_leaves, treedef = jax.tree.flatten(template)  # arrays or ShapeDtypeStructs
     table = [{"shape": list(x.shape), "dtype": str(np.dtype(x.dtype))} for x in template_leaves]
-    if table != meta.get("leaves"):
+    saved_table = meta.get("leaves")
+    if table != saved_table:
+        saved_table = saved_table if isinstance(saved_table, list) else []
+        first = next(
+            (i for i, (a, b) in enumerate(zip(saved_table, table, strict=False)) if a != b),
+            min(len(saved_table), len(table)),
+        )
         raise CheckpointError(
             f"checkpoint {path}: its state has another structure than this code builds "
-            f"({len(meta.get('leaves', []))} leaves saved, {len(table)} expected, or "
-            "shapes/dtypes differ)"
+            f"({len(saved_table)} leaves saved, {len(table)} expected; first difference at "
+            f"leaf {first}: saved {saved_table[first] if first < len(saved_table) else None}, "
+            f"expected {table[first] if first < len(table) else None}; written by commit "
+            f"{meta.get('git_commit')}, now {git_commit()})"
         )
     ocp, checkpointer = _checkpointer()
     abstract = _as_tree(

@@ -329,9 +329,16 @@ def save(config: TrainConfig, path: str | Path) -> None:
     path = Path(path)
     data = to_dict(config)
     if path.suffix in (".yaml", ".yml"):
-        path.write_text(yaml.safe_dump(data, sort_keys=False))
+        text = yaml.safe_dump(data, sort_keys=False)
     else:
-        path.write_text(json.dumps(data, indent=2) + "\n")
+        text = json.dumps(data, indent=2) + "\n"
+    # temp file + rename: a kill mid-write never leaves a cut-short config behind
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        tmp.write_text(text)
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 # ----------------------------------------------------------------------------- validation
@@ -339,6 +346,7 @@ def save(config: TrainConfig, path: str | Path) -> None:
 PILOT_KINDS = ("expert", "laggy", "noisy", "imitation", "zero")
 PILOT_SOURCES = ("release", "scripted")
 LAGRANGE_METHODS = ("lagrangian", "pid", "fixed")
+MAX_STEPS = 2**31 - 1
 
 
 def _require(ok: bool, key: str, message: str) -> None:
@@ -353,8 +361,17 @@ def _finite(x: float) -> bool:
 def validate(config: TrainConfig) -> None:
     """Raise `ConfigError` naming the first bad key; pure checks, no files touched."""
     c = config
-    _require(c.seed >= 0, "seed", f"must be >= 0, got {c.seed}")
+    _require(0 <= c.seed < 2**63, "seed", f"must be in [0, 2**63), got {c.seed}")
     _require(c.total_steps > 0, "total_steps", f"must be > 0, got {c.total_steps}")
+    # env steps are counted in int32 inside the jitted trainer: larger step counts would
+    # wrap around (total_steps) or fail deep inside JAX (the schedule thresholds)
+    for key, v in (
+        ("total_steps", c.total_steps),
+        ("ppo.warmup_steps", c.ppo.warmup_steps),
+        ("ppo.lr_decay_every", c.ppo.lr_decay_every),
+        ("lagrange.start_step", c.lagrange.start_step),
+    ):
+        _require(v <= MAX_STEPS, key, f"must be <= {MAX_STEPS:,d} (int32 step counter), got {v}")
 
     e = c.env
     from rsajax.envs import names as world_names  # light: the registry imports no world
@@ -433,6 +450,12 @@ def validate(config: TrainConfig) -> None:
         v = getattr(g, name)
         _require(_finite(v) and v >= 0, f"lagrange.{name}", f"must be >= 0, got {v}")
     _require(g.method != "pid" or g.pid_ki > 0, "lagrange.pid_ki", "must be > 0 for the pid method")
+
+    _require(
+        derived(c).total_steps <= MAX_STEPS,
+        "total_steps",
+        f"rounded up to whole updates of {batch} steps it exceeds {MAX_STEPS:,d} (int32)",
+    )
 
     lg = c.log
     _require(
