@@ -170,11 +170,16 @@ def read_episode(path: str | os.PathLike) -> Episode:
     """Read and validate one episode file; :class:`DemoError` names the file and the fault."""
     path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as data:
-            missing = _KEYS - set(data.files)
-            if missing:
-                raise DemoError(f"{path}: missing {sorted(missing)}")
-            fields = {k: data[k] for k in _KEYS}
+        # open the file here: np.load(path) leaks its handle when the zip is damaged
+        with open(path, "rb") as f:
+            data = np.load(f, allow_pickle=False)
+            if not isinstance(data, np.lib.npyio.NpzFile):  # a bare .npy array
+                raise DemoError(f"{path}: not an .npz archive of episode arrays")
+            with data:
+                missing = _KEYS - set(data.files)
+                if missing:
+                    raise DemoError(f"{path}: missing {sorted(missing)}")
+                fields = {k: data[k] for k in _KEYS}
     except DemoError:
         raise
     except FileNotFoundError:
