@@ -62,6 +62,10 @@ class AffineParams:
     init_scale: jax.Array  # [] reset state ~ U(-init_scale, init_scale)
     bound: jax.Array  # [] |state| above this terminates the episode (crash)
     crash_penalty: jax.Array  # [] subtracted from the reward on a crash
+    # fault injection for reliability tests: at this episode step (>= 1) the observation /
+    # the reward is NaN; -1 (the default) never
+    nan_obs_at_step: jax.Array = struct.field(default_factory=lambda: jnp.asarray(-1, jnp.int32))
+    nan_reward_at_step: jax.Array = struct.field(default_factory=lambda: jnp.asarray(-1, jnp.int32))
     max_steps: int = struct.field(pytree_node=False, default=200)  # truncation limit
 
 
@@ -147,6 +151,9 @@ class AffineWorld:
         timeout = jnp.logical_and(steps >= params.max_steps, jnp.logical_not(crash))
         reward = -0.1 * norm - jnp.where(crash, params.crash_penalty, 0.0)
         f32 = jnp.float32
+        obs = _observe(x, ps.goal, params)
+        obs = jnp.where(steps == params.nan_obs_at_step, jnp.nan, obs).astype(f32)
+        reward = jnp.where(steps == params.nan_reward_at_step, jnp.nan, reward)
         info = dict(state.info)
         info.update(
             rng=rng,
@@ -160,7 +167,7 @@ class AffineWorld:
         new_ps = AffineState(x=x, goal=ps.goal)
         return state.replace(
             pipeline_state=new_ps,
-            obs=_observe(x, ps.goal, params),
+            obs=obs,
             reward=reward.astype(f32),
             done=jnp.logical_or(crash, timeout).astype(f32),
             info=info,

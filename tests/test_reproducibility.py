@@ -1,0 +1,118 @@
+"""Same seed and config -> bitwise-identical metrics and final state on the same machine;
+every checkpoint records the package versions and the git commit it was made with.
+
+The default test trains the tiny affine config of tests/test_train_cli.py twice in this
+process (a seed change must change the numbers, so the comparison can fail); the slow
+one runs `configs/affine_test.yaml` twice as separate `python -m rsajax.train` processes.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata as md
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from rsajax import checkpoint as ckpt
+from rsajax import config as C
+from rsajax import train
+
+REPO = Path(__file__).resolve().parents[1]
+
+TINY = [
+    "env.name=affine",
+    "env.fuel_term=false",
+    "env.n_envs=4",
+    "pilot.kind=noisy",
+    "ppo.rollout_steps=16",
+    "ppo.minibatch_size=32",
+    "ppo.epochs=2",
+    "ppo.hidden=[32, 32]",
+    "ppo.warmup_steps=128",
+    "lagrange.start_step=192",
+    "lagrange.threshold=100",
+    "lagrange.lr=0.05",
+    "log.updates_per_chunk=1",
+    "log.checkpoint_every_chunks=1",
+    "log.tensorboard=false",
+    "log.progress=false",
+    "total_steps=256",
+]
+
+
+def metric_rows(run_dir: Path) -> list[dict]:
+    rows = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    for r in rows:
+        r.pop("wall_s")  # the only wall-clock field
+    return rows
+
+
+def test_same_seed_gives_bitwise_identical_runs(tmp_path):
+    config = C.load(None, TINY)
+    a, code_a = train.run(config, tmp_path / "a")
+    b, code_b = train.run(config, tmp_path / "b")
+    assert code_a == code_b == 0
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        assert np.array_equal(np.asarray(x), np.asarray(y))
+    rows_a, rows_b = metric_rows(tmp_path / "a"), metric_rows(tmp_path / "b")
+    assert len(rows_a) == 4 and rows_a == rows_b  # float values compared exactly
+    meta_a = ckpt.read_meta(ckpt.latest(tmp_path / "a" / "checkpoints"))
+    meta_b = ckpt.read_meta(ckpt.latest(tmp_path / "b" / "checkpoints"))
+    assert meta_a["sha256"] == meta_b["sha256"]
+    # another seed changes the numbers: the comparison above can fail
+    c, _ = train.run(C.load(None, TINY + ["seed=1"]), tmp_path / "c")
+    assert metric_rows(tmp_path / "c") != rows_a
+    assert ckpt.read_meta(ckpt.latest(tmp_path / "c" / "checkpoints"))["sha256"] != meta_a["sha256"]
+
+
+def test_checkpoints_record_versions_and_commit(tmp_path):
+    train.run(C.load(None, TINY + ["total_steps=64"]), tmp_path / "r")
+    last = ckpt.latest(tmp_path / "r" / "checkpoints")
+    meta = ckpt.read_meta(last)
+    for name in ("jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "numpy"):
+        assert meta["versions"][name] == md.version(name), name
+    assert meta["versions"]["python"] == ".".join(map(str, sys.version_info[:3]))
+    head = subprocess.run(
+        ["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True
+    )
+    if head.returncode != 0:
+        pytest.skip("not a git checkout")
+    assert meta["git_commit"].split("+")[0] == head.stdout.strip()
+    assert meta["git_commit"].endswith("+dirty") == bool(
+        subprocess.run(
+            ["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+        ).stdout.strip()
+    )
+    # the resolved config is recorded both in meta.json and as YAML beside it
+    assert C.from_dict(meta["config"]) == C.load(last / "config.yaml")
+    assert C.load(tmp_path / "r" / "config.yaml") == C.load(last / "config.yaml")
+
+
+@pytest.mark.slow
+def test_affine_preset_twice_as_processes(tmp_path):
+    """`configs/affine_test.yaml` (32 envs x 128 steps), 2 updates, in two processes."""
+    env = dict(
+        os.environ,
+        JAX_PLATFORMS="cpu",
+        JAX_COMPILATION_CACHE_DIR=str(tmp_path / "jax_cache"),
+        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+    )
+    digests = []
+    for name in ("a", "b"):
+        argv = [sys.executable, "-m", "rsajax.train", "--config", "configs/affine_test.yaml",
+                "--run-dir", str(tmp_path / name), "--set", "total_steps=8192",
+                "--set", "log.updates_per_chunk=1", "--set", "log.tensorboard=false"]  # fmt: skip
+        proc = subprocess.run(argv, cwd=REPO, env=env, capture_output=True, text=True, timeout=580)
+        assert proc.returncode == 0, proc.stderr
+        digests.append(ckpt.read_meta(ckpt.latest(tmp_path / name / "checkpoints"))["sha256"])
+    assert metric_rows(tmp_path / "a") == metric_rows(tmp_path / "b")
+    assert len(metric_rows(tmp_path / "a")) == 2
+    assert digests[0] == digests[1]
