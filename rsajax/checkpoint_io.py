@@ -105,7 +105,11 @@ def load_model(path: str | os.PathLike, kind: str | None = None) -> tuple[dict, 
     """Read a model file -> ``(header, trees)``; with ``kind``, check the header's kind."""
     path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as data:
+        data = np.load(path, allow_pickle=False)
+        # a bare .npy under a model's name loads as an array, not an archive
+        if not isinstance(data, np.lib.npyio.NpzFile):
+            raise ModelFileError(f"{path}: a bare array, not an rsajax model archive")
+        with data:
             flat = {key: data[key] for key in data.files}
     except FileNotFoundError:
         raise ModelFileError(f"{path}: no such model file") from None

@@ -384,12 +384,6 @@ def test_damaged_release_checkpoints_raise_checkpoint_error(tmp_path, data):
     assert isinstance(tree, dict)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=TypeError,
-    reason="rsajax/checkpoint_io.py load_model: `with np.load(path)` on a bare .npy gives "
-    "an ndarray, which is no context manager (TypeError); fix belongs to its owner",
-)
 def test_bare_npy_under_a_model_name_raises_model_file_error(tmp_path):
     path = tmp_path / "m.npz"
     with path.open("wb") as f:
