@@ -1,5 +1,6 @@
 """rsajax.crppo and rsajax.copilot on the affine world at tiny sizes."""
 
+import sys
 from pathlib import Path
 
 import jax
@@ -11,23 +12,13 @@ from rsajax import config as C
 from rsajax import copilot as cp
 from rsajax import crppo
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from tiny_affine import TINY_AFFINE  # noqa: E402
+
 # batch 4 x 16 = 64 steps per update; updates 1-2 warm up (steps before < 128); lambda
 # thaws from update 4 (steps before >= 192); d = +100 per episode cannot be met
 # (rewards are negative), so the constraint is violated and lambda must grow.
-TINY = [
-    "env.name=affine",
-    "env.fuel_term=false",
-    "env.n_envs=4",
-    "pilot.kind=noisy",
-    "ppo.rollout_steps=16",
-    "ppo.minibatch_size=32",
-    "ppo.epochs=2",
-    "ppo.hidden=[32, 32]",
-    "ppo.warmup_steps=128",
-    "lagrange.start_step=192",
-    "lagrange.threshold=100",
-    "lagrange.lr=0.05",
-    "log.updates_per_chunk=1",
+TINY = TINY_AFFINE + [
     "total_steps=320",
 ]
 SHARED = Path(__file__).resolve().parents[2] / "shared"

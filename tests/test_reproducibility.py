@@ -23,22 +23,12 @@ from rsajax import checkpoint as ckpt
 from rsajax import config as C
 from rsajax import train
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from tiny_affine import TINY_AFFINE  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 
-TINY = [
-    "env.name=affine",
-    "env.fuel_term=false",
-    "env.n_envs=4",
-    "pilot.kind=noisy",
-    "ppo.rollout_steps=16",
-    "ppo.minibatch_size=32",
-    "ppo.epochs=2",
-    "ppo.hidden=[32, 32]",
-    "ppo.warmup_steps=128",
-    "lagrange.start_step=192",
-    "lagrange.threshold=100",
-    "lagrange.lr=0.05",
-    "log.updates_per_chunk=1",
+TINY = TINY_AFFINE + [
     "log.checkpoint_every_chunks=1",
     "log.tensorboard=false",
     "log.progress=false",
