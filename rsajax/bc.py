@@ -38,7 +38,6 @@ from __future__ import annotations
 import os
 import re
 import tempfile
-import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -50,7 +49,7 @@ import optax
 from flax import struct
 
 from rsajax import pilots as pilots_lib
-from rsajax.checkpoint_io import save_model
+from rsajax.checkpoint_io import DAMAGED_ARCHIVE_ERRORS, save_model
 from rsajax.networks import GaussianPolicy, gaussian_log_prob
 
 __all__ = [
@@ -184,7 +183,7 @@ def read_episode(path: str | os.PathLike) -> Episode:
         raise
     except FileNotFoundError:
         raise DemoError(f"{path}: no such episode file") from None
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
+    except DAMAGED_ARCHIVE_ERRORS as exc:
         raise DemoError(f"{path}: unreadable or truncated episode file ({exc})") from None
     version = fields["version"]
     if version.shape != () or version.dtype.kind not in "iu" or int(version) != DEMO_VERSION:

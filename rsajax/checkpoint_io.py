@@ -101,6 +101,22 @@ def save_model(path: str | os.PathLike, header: dict, trees: dict[str, Any]) -> 
     return path
 
 
+# What reading a damaged .npz can raise: zipfile reports a cut or garbled archive as
+# BadZipFile/EOFError/OSError/ValueError, an unknown compression method as
+# NotImplementedError, an "encrypted" member flag as RuntimeError, a member listed but
+# unreadable as KeyError. Every reader of the project's archives turns these into its own
+# error type naming the file.
+DAMAGED_ARCHIVE_ERRORS = (
+    OSError,
+    ValueError,
+    EOFError,
+    zipfile.BadZipFile,
+    KeyError,
+    NotImplementedError,
+    RuntimeError,
+)
+
+
 def load_model(path: str | os.PathLike, kind: str | None = None) -> tuple[dict, dict]:
     """Read a model file -> ``(header, trees)``; with ``kind``, check the header's kind."""
     path = Path(path)
@@ -113,7 +129,7 @@ def load_model(path: str | os.PathLike, kind: str | None = None) -> tuple[dict, 
             flat = {key: data[key] for key in data.files}
     except FileNotFoundError:
         raise ModelFileError(f"{path}: no such model file") from None
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+    except DAMAGED_ARCHIVE_ERRORS as exc:
         raise ModelFileError(f"{path}: not a readable model file ({exc})") from None
     if _HEADER not in flat:
         raise ModelFileError(f"{path}: no {_HEADER} entry; not an rsajax model file")
