@@ -23,3 +23,12 @@ if _cache:
     jax.config.update("jax_compilation_cache_dir", _cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+# CI runs the property tests on a fixed, derandomised set of examples, so a submission's
+# result does not depend on the draw; local runs keep exploring new examples (and keep
+# the failures they find in .hypothesis/).
+if os.environ.get("CI"):
+    from hypothesis import settings
+
+    settings.register_profile("ci", derandomize=True, database=None)
+    settings.load_profile("ci")
