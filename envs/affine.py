@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from .core import State
+from .core import State, first_info
 
 __all__ = [
     "AffineParams",
@@ -121,18 +121,11 @@ class AffineWorld:
         x = jax.random.uniform(key_x, (STATE_SIZE,), jnp.float32, -1.0, 1.0) * params.init_scale
         goal = jax.random.uniform(key_goal, (), jnp.float32, -1.0, 1.0)
         zero = jnp.zeros((), jnp.float32)
-        info = {
-            "rng": key_next,
-            "steps": jnp.zeros((), jnp.int32),
-            "terminated": zero,
-            "truncated": zero,
-            "success": zero,
-            "crash": zero,
-            "timeout": zero,
-        }
+        obs = _observe(x, goal, params)
+        info = first_info(key_next, obs)
         return State(
             pipeline_state=AffineState(x=x, goal=goal),
-            obs=_observe(x, goal, params),
+            obs=obs,
             reward=zero,
             done=zero,
             metrics={},

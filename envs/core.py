@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-__all__ = ["State", "World", "autoreset_step", "brax_env", "OUTCOME_KEYS"]
+__all__ = ["State", "World", "autoreset_step", "brax_env", "first_info", "OUTCOME_KEYS"]
 
 OUTCOME_KEYS = ("success", "crash", "timeout")
 
@@ -70,6 +70,26 @@ class World(Protocol):
     def reset(self, key: jax.Array, params: Any) -> State: ...
 
     def step(self, state: State, action: jax.Array, params: Any) -> State: ...
+
+
+def first_info(rng: jax.Array, obs: jax.Array, steps: jax.Array | int = 0, **extra) -> dict:
+    """The info dict of an episode's first state, with every key the contract names.
+
+    `rng` [2] uint32 is the key the first step draws from; `obs` [observation_size] also
+    stands in `final_obs`, so the info pytree keeps one structure in a scan; `extra` adds
+    the world's own scalars (given at their first-state values and dtypes).
+    """
+    zero = jnp.zeros((), jnp.float32)
+    info = {
+        "rng": jnp.asarray(rng),
+        "steps": jnp.asarray(steps, jnp.int32),
+        "terminated": zero,
+        "truncated": zero,
+        **{k: zero for k in OUTCOME_KEYS},
+        "final_obs": obs,
+    }
+    info.update(extra)
+    return info
 
 
 def autoreset_step(world: World, state: State, action: jax.Array, params: Any) -> State:

@@ -94,7 +94,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from .core import State
+from .core import State, first_info
 
 __all__ = [
     "DRONE_REACHER",
@@ -481,21 +481,13 @@ class DroneWorld:
         body = self.body_at_rest(start)
         ned = body.ned_state()
         zero = jnp.zeros((), jnp.float32)
-        info = {
-            "rng": rng,
-            "steps": jnp.zeros((), jnp.int32),
-            "terminated": zero,
-            "truncated": zero,
-            "success": zero,
-            "crash": zero,
-            "timeout": zero,
-            "distance": jnp.linalg.norm(target - ned[:3]).astype(jnp.float32),
-            "applied_action": jnp.zeros((ACTION_SIZE,), jnp.float32),
-        }
         obs = observe(ned, target)
-        # autoreset_step writes info["final_obs"]; holding it from reset on keeps the
-        # info pytree the same shape before and after, as lax.scan requires.
-        info["final_obs"] = obs
+        info = first_info(
+            rng,
+            obs,
+            distance=jnp.linalg.norm(target - ned[:3]).astype(jnp.float32),
+            applied_action=jnp.zeros((ACTION_SIZE,), jnp.float32),
+        )
         pipeline_state = DronePipelineState(
             body=body, target=target, prev_shaping=shaping(ned).astype(jnp.float32)
         )

@@ -25,7 +25,7 @@ import numpy as np
 from flax import struct
 
 from . import lunar_physics as phys
-from .core import State
+from .core import State, first_info
 
 F32 = jnp.float32
 
@@ -519,19 +519,7 @@ class LunarWorld:
         obs = observe(ps, params)
         ps = ps.replace(prev_shaping=_shaping(self.kind, obs, ps, params).astype(F32))
         zero = jnp.zeros((), F32)
-        info = {
-            "rng": jnp.asarray(key),
-            "steps": ps.steps,
-            "terminated": zero,
-            "truncated": zero,
-            "success": zero,
-            "crash": zero,
-            "timeout": zero,
-            "m_power": zero,
-            "s_power": zero,
-            # present from the start so a scan over core.autoreset_step keeps one pytree
-            "final_obs": obs,
-        }
+        info = first_info(key, obs, steps=ps.steps, m_power=zero, s_power=zero)
         return State(pipeline_state=ps, obs=obs, reward=zero, done=zero, metrics={}, info=info)
 
     # -- step
