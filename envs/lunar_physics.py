@@ -474,75 +474,6 @@ def _contact_constraints(bodies, m, inv_m, inv_i, friction):
     )
 
 
-def _solve_contact_velocity(v, w, cc, ni, ti, mb, ib):
-    """One sequential-impulse pass over one leg's contact slots (static ground).
-
-    v [2], w [], cc: this leg's constraints with slot axis first, ni/ti [slot, 2pt].
-    """
-    for slot in range(N_SLOTS):
-        n = cc["normal"][slot]
-        t = cc["tangent"][slot]
-        rb = cc["rb"][slot]
-        count = cc["count"][slot]
-        # friction first
-        new_ti = []
-        for j in range(2):
-            active = j < count
-            dv = v + _cross_sv(w, rb[j])
-            vt = _dot(dv, t)
-            lam = cc["tangent_mass"][slot, j] * (-vt)
-            max_f = cc["friction"] * ni[slot, j]
-            new = jnp.clip(ti[slot, j] + lam, -max_f, max_f)
-            lam = jnp.where(active, new - ti[slot, j], 0.0)
-            p = lam * t
-            v = v + mb * p
-            w = w + ib * _cross(rb[j], p)
-            new_ti.append(jnp.where(active, new, ti[slot, j]))
-        ti = ti.at[slot].set(jnp.stack(new_ti))
-        # normal, single point (also the reduced ill-conditioned case)
-        dv0 = v + _cross_sv(w, rb[0])
-        vn = _dot(dv0, n)
-        lam = -cc["normal_mass"][slot, 0] * vn
-        new0 = jnp.maximum(ni[slot, 0] + lam, 0.0)
-        single = count == 1
-        lam = jnp.where(single, new0 - ni[slot, 0], 0.0)
-        p = lam * n
-        v1 = v + mb * p
-        w1 = w + ib * _cross(rb[0], p)
-        # two-point block solver (b2ContactSolver's LCP cases)
-        a0, a1 = ni[slot, 0], ni[slot, 1]
-        dv_a = v + _cross_sv(w, rb[0])
-        dv_b = v + _cross_sv(w, rb[1])
-        b0 = _dot(dv_a, n) - (cc["k11"][slot] * a0 + cc["k12"][slot] * a1)
-        b1 = _dot(dv_b, n) - (cc["k12"][slot] * a0 + cc["k22"][slot] * a1)
-        x0 = -(cc["nm11"][slot] * b0 + cc["nm12"][slot] * b1)
-        x1 = -(cc["nm12"][slot] * b0 + cc["nm22"][slot] * b1)
-        case1 = (x0 >= 0.0) & (x1 >= 0.0)
-        y0 = -cc["normal_mass"][slot, 0] * b0
-        vn2 = cc["k12"][slot] * y0 + b1
-        case2 = (y0 >= 0.0) & (vn2 >= 0.0)
-        z1 = -cc["normal_mass"][slot, 1] * b1
-        vn1 = cc["k12"][slot] * z1 + b0
-        case3 = (z1 >= 0.0) & (vn1 >= 0.0)
-        case4 = (b0 >= 0.0) & (b1 >= 0.0)
-        sol0 = jnp.where(case1, x0, jnp.where(case2, y0, 0.0))
-        sol1 = jnp.where(case1, x1, jnp.where(case2, 0.0, jnp.where(case3, z1, 0.0)))
-        solved = case1 | case2 | case3 | case4
-        blk = cc["block"][slot] & solved
-        d0 = jnp.where(blk, sol0 - a0, 0.0)
-        d1 = jnp.where(blk, sol1 - a1, 0.0)
-        p0 = d0 * n
-        p1 = d1 * n
-        v2 = v + mb * (p0 + p1)
-        w2 = w + ib * (_cross(rb[0], p0) + _cross(rb[1], p1))
-        v = jnp.where(cc["block"][slot], v2, v1)
-        w = jnp.where(cc["block"][slot], w2, w1)
-        n0 = jnp.where(cc["block"][slot], jnp.where(blk, sol0, a0), jnp.where(single, new0, a0))
-        n1 = jnp.where(cc["block"][slot], jnp.where(blk, sol1, a1), a1)
-        ni = ni.at[slot].set(jnp.stack([n0, n1]))
-    return v, w, ni, ti
-
-
 def _solve_contact_position(com, ang, m, mb, ib, baumgarte):
     """One position pass over one leg's contact slots; returns com, ang, min separation."""
     min_sep = jnp.zeros((), F32)
@@ -611,77 +542,6 @@ def _solve22(k11, k12, k22, b):
     return _v(det * (k22 * b[..., 0] - k12 * b[..., 1]), det * (k11 * b[..., 1] - k12 * b[..., 0]))
 
 
-def _solve33(k, b):
-    k11, k12, k13, k22, k23, k33 = k
-    ex = jnp.stack([k11, k12, k13], -1)
-    ey = jnp.stack([k12, k22, k23], -1)
-    ez = jnp.stack([k13, k23, k33], -1)
-    det = _safe_div(1.0, jnp.sum(ex * jnp.cross(ey, ez), -1))
-    x = det * jnp.sum(b * jnp.cross(ey, ez), -1)
-    y = det * jnp.sum(ex * jnp.cross(b, ez), -1)
-    z = det * jnp.sum(ex * jnp.cross(ey, b), -1)
-    return x, y, z
-
-
-def _solve_joint_velocity(j, va, wa, vb, wb, jc, impulse, motor_impulse, max_motor):
-    """One revolute joint: motor, then limit (3x3 with the point) or the point alone."""
-    ra, rb = jc["ra"][j], jc["rb"][j]
-    ma, ia, mb, ib = jc["ma"], jc["ia"], jc["mb"], jc["ib"]
-    k = tuple(x[j] for x in jc["k"])
-    state = jc["limit_state"][j]
-    old = motor_impulse[j]
-    if jc["block_motor"]:
-        # Motor and point constraint solved together (3x3), then the motor impulse
-        # clamped to its budget and the point re-solved with it fixed. Same fixed point
-        # as Box2D's motor-then-point sweeps, which converge slowly here (a light leg
-        # on a heavy hull), so far fewer iterations reach Box2D's 180-iteration answer.
-        cdot1 = vb + _cross_sv(wb, rb) - va - _cross_sv(wa, ra)
-        x, y, z = _solve33(k, jnp.concatenate([cdot1, (wb - wa - jc["speed"][j])[None]]))
-        new = jnp.clip(old - z, -max_motor, max_motor)
-        dz = new - old
-        reduced = _solve22(k[0], k[1], k[3], -cdot1 - dz * _v(k[2], k[4]))
-        free = jnp.abs(old - z) <= max_motor
-        pxy = jnp.where(free, -_v(x, y), reduced)
-        motor_impulse = motor_impulse.at[j].set(new)
-        impulse = impulse.at[j, :2].add(pxy)
-        va = va - ma * pxy
-        wa = wa - ia * (_cross(ra, pxy) + dz)
-        vb = vb + mb * pxy
-        wb = wb + ib * (_cross(rb, pxy) + dz)
-    else:
-        # motor (b2RevoluteJoint: angular only, torque budget dt * maxMotorTorque)
-        cdot = wb - wa - jc["speed"][j]
-        imp = -jc["motor_mass"][j] * cdot
-        new = jnp.clip(old + imp, -max_motor, max_motor)
-        imp = new - old
-        motor_impulse = motor_impulse.at[j].set(new)
-        wa = wa - ia * imp
-        wb = wb + ib * imp
-    # limit + point
-    cdot1 = vb + _cross_sv(wb, rb) - va - _cross_sv(wa, ra)
-    cdot2 = wb - wa
-    x, y, z = _solve33(k, jnp.concatenate([cdot1, cdot2[None]]))
-    full = -jnp.stack([x, y, z])
-    iz = impulse[j, 2]
-    new_z = iz + full[2]
-    clamp = jnp.where(state == LIMIT_LOWER, new_z < 0.0, new_z > 0.0)
-    rhs = -cdot1 + iz * _v(k[2], k[4])
-    reduced = _solve22(k[0], k[1], k[3], rhs)
-    lim_imp = jnp.where(clamp, jnp.stack([reduced[0], reduced[1], -iz]), full)
-    # point alone (limit inactive)
-    pt = _solve22(k[0], k[1], k[3], -cdot1)
-    pt_imp = jnp.stack([pt[0], pt[1], jnp.zeros((), F32)])
-    limited = state != LIMIT_INACTIVE
-    d = jnp.where(limited, lim_imp, pt_imp)
-    impulse = impulse.at[j].set(impulse[j] + d)
-    p = d[:2]
-    va = va - ma * p
-    wa = wa - ia * (_cross(ra, p) + d[2])
-    vb = vb + mb * p
-    wb = wb + ib * (_cross(rb, p) + d[2])
-    return va, wa, vb, wb, impulse, motor_impulse
-
-
 def _solve_joint_position(j, ca, aa, cb, ab, state, motor_mass, params, ma, ia, mb, ib):
     """One revolute joint's position pass: limit, then point. Returns okay flag too."""
     _, lower, upper, _ = _joint_frames(params)
@@ -711,6 +571,284 @@ def _solve_joint_position(j, ca, aa, cb, ab, state, motor_mass, params, ma, ia, 
     ab = ab + ib * _cross(rb, imp)
     okay = (pos_err <= LINEAR_SLOP) & (ang_err <= ANGULAR_SLOP)
     return ca, aa, cb, ab, okay
+
+
+# ----------------------------------------------------------------------------- sweeps
+# The velocity sweeps run 180 times a step, so they are written on scalars: every
+# quantity is its own 0-d array (a vector is an (x, y) tuple) and nothing is indexed,
+# stacked or scattered inside the loop. Under vmap each scalar becomes one [n] array
+# and a sweep is straight-line elementwise code that XLA fuses into a few loops over
+# the batch; the array form (slices of [n, 3, 2] and `.at[]` scatters) cost about
+# 30x more per sweep on CPU. Same arithmetic as Box2D's b2RevoluteJoint and
+# b2ContactSolver, in the same order.
+
+
+def _s_dot(a, b):
+    return a[0] * b[0] + a[1] * b[1]
+
+
+def _s_cross(a, b):
+    return a[0] * b[1] - a[1] * b[0]
+
+
+def _s_cross_sv(s, v):
+    return (-s * v[1], s * v[0])
+
+
+def _s_axpy(v, a, p):  # v + a * p
+    return (v[0] + a * p[0], v[1] + a * p[1])
+
+
+def _s_relative_velocity(va, wa, ra, vb, wb, rb):
+    """vB + wB x rB - vA - wA x rA, evaluated left to right as Box2D does."""
+    return (
+        vb[0] + (-wb * rb[1]) - va[0] - (-wa * ra[1]),
+        vb[1] + wb * rb[0] - va[1] - wa * ra[0],
+    )
+
+
+def _s_velocity_at(v, w, r):  # v + w x r
+    return (v[0] - w * r[1], v[1] + w * r[0])
+
+
+def _s_where(c, a, b):
+    return tuple(jnp.where(c, x, y) for x, y in zip(a, b, strict=True))
+
+
+def _s_solve22(k11, k12, k22, b):
+    det = _safe_div(1.0, k11 * k22 - k12 * k12)
+    return (det * (k22 * b[0] - k12 * b[1]), det * (k11 * b[1] - k12 * b[0]))
+
+
+def _s_solve33(k, b):
+    """Box2D's b2Mat33::Solve33 for the symmetric k = (k11, k12, k13, k22, k23, k33)."""
+    k11, k12, k13, k22, k23, k33 = k
+    # columns ex, ey, ez; det = ex . (ey x ez)
+    c1 = (k22 * k33 - k23 * k23, k23 * k13 - k12 * k33, k12 * k23 - k22 * k13)  # ey x ez
+    det = _safe_div(1.0, k11 * c1[0] + k12 * c1[1] + k13 * c1[2])
+    b0, b1, b2 = b
+    x = det * (b0 * c1[0] + b1 * c1[1] + b2 * c1[2])
+    # b x ez, ey x b
+    bz = (b1 * k33 - b2 * k23, b2 * k13 - b0 * k33, b0 * k23 - b1 * k13)
+    y = det * (k11 * bz[0] + k12 * bz[1] + k13 * bz[2])
+    yb = (k22 * b2 - k23 * b1, k23 * b0 - k12 * b2, k12 * b1 - k22 * b0)
+    z = det * (k11 * yb[0] + k12 * yb[1] + k13 * yb[2])
+    return x, y, z
+
+
+def _joint_consts(jc, j):
+    """Scalars of joint j from `_joints_init`'s dict (done once, outside the sweeps)."""
+    return dict(
+        ra=(jc["ra"][j][0], jc["ra"][j][1]),
+        rb=(jc["rb"][j][0], jc["rb"][j][1]),
+        k=tuple(x[j] for x in jc["k"]),
+        limit_state=jc["limit_state"][j],
+        speed=jc["speed"][j],
+        motor_mass=jc["motor_mass"][j],
+    )
+
+
+def _s_joint_velocity(va, wa, vb, wb, impulse, motor, c, ma, ia, mb, ib, max_motor, block):
+    """One revolute joint on scalars: motor, then limit (3x3 with the point) or point.
+
+    va, vb (x, y); wa, wb []; impulse (x, y, z) (point x, y and limit); motor [].
+    Returns the same quantities updated."""
+    ra, rb, k = c["ra"], c["rb"], c["k"]
+    if block:
+        # Motor and point solved together (3x3), the motor impulse clamped to its
+        # budget and the point re-solved with it fixed (see LunarParams.block_motor).
+        cdot1 = _s_relative_velocity(va, wa, ra, vb, wb, rb)
+        x, y, z = _s_solve33(k, (cdot1[0], cdot1[1], wb - wa - c["speed"]))
+        new = jnp.clip(motor - z, -max_motor, max_motor)
+        dz = new - motor
+        reduced = _s_solve22(k[0], k[1], k[3], (-cdot1[0] - dz * k[2], -cdot1[1] - dz * k[4]))
+        free = jnp.abs(motor - z) <= max_motor
+        pxy = _s_where(free, (-x, -y), reduced)
+        motor = new
+        impulse = (impulse[0] + pxy[0], impulse[1] + pxy[1], impulse[2])
+        va = _s_axpy(va, -ma, pxy)
+        wa = wa - ia * (_s_cross(ra, pxy) + dz)
+        vb = _s_axpy(vb, mb, pxy)
+        wb = wb + ib * (_s_cross(rb, pxy) + dz)
+    else:
+        # motor (b2RevoluteJoint: angular only, torque budget dt * maxMotorTorque)
+        cdot = wb - wa - c["speed"]
+        new = jnp.clip(motor - c["motor_mass"] * cdot, -max_motor, max_motor)
+        imp = new - motor
+        motor = new
+        wa = wa - ia * imp
+        wb = wb + ib * imp
+    # limit + point
+    cdot1 = _s_relative_velocity(va, wa, ra, vb, wb, rb)
+    cdot2 = wb - wa
+    x, y, z = _s_solve33(k, (cdot1[0], cdot1[1], cdot2))
+    full = (-x, -y, -z)
+    iz = impulse[2]
+    new_z = iz + full[2]
+    state = c["limit_state"]
+    clamp = jnp.where(state == LIMIT_LOWER, new_z < 0.0, new_z > 0.0)
+    reduced = _s_solve22(k[0], k[1], k[3], (-cdot1[0] + iz * k[2], -cdot1[1] + iz * k[4]))
+    lim = _s_where(clamp, (reduced[0], reduced[1], -iz), full)
+    pt = _s_solve22(k[0], k[1], k[3], (-cdot1[0], -cdot1[1]))
+    zero = jnp.zeros_like(pt[0])
+    d = _s_where(state != LIMIT_INACTIVE, lim, (pt[0], pt[1], zero))
+    impulse = (impulse[0] + d[0], impulse[1] + d[1], impulse[2] + d[2])
+    p = (d[0], d[1])
+    va = _s_axpy(va, -ma, p)
+    wa = wa - ia * (_s_cross(ra, p) + d[2])
+    vb = _s_axpy(vb, mb, p)
+    wb = wb + ib * (_s_cross(rb, p) + d[2])
+    return va, wa, vb, wb, impulse, motor
+
+
+def _contact_consts(cc, leg, slot):
+    """Scalars of one (leg, slot) manifold from `_contact_constraints`' dict."""
+    pick = cc if leg is None else jax.tree.map(lambda x: x[leg] if jnp.ndim(x) else x, cc)
+    g = jax.tree.map(lambda x: x[slot] if jnp.ndim(x) else x, pick)
+    return dict(
+        normal=(g["normal"][0], g["normal"][1]),
+        tangent=(g["tangent"][0], g["tangent"][1]),
+        rb=((g["rb"][0][0], g["rb"][0][1]), (g["rb"][1][0], g["rb"][1][1])),
+        normal_mass=(g["normal_mass"][0], g["normal_mass"][1]),
+        tangent_mass=(g["tangent_mass"][0], g["tangent_mass"][1]),
+        k11=g["k11"],
+        k12=g["k12"],
+        k22=g["k22"],
+        nm11=g["nm11"],
+        nm12=g["nm12"],
+        nm22=g["nm22"],
+        block=g["block"],
+        count=g["count"],
+    )
+
+
+def _s_contact_velocity(v, w, c, ni, ti, mb, ib, friction):
+    """One sequential-impulse pass over one manifold against the static ground.
+
+    v (x, y), w []; c: `_contact_consts`; ni, ti (pt0, pt1). Returns v, w, ni, ti."""
+    n, t, rb, count = c["normal"], c["tangent"], c["rb"], c["count"]
+    # friction first
+    new_ti = []
+    for j in range(2):
+        active = j < count
+        vt = _s_dot(_s_velocity_at(v, w, rb[j]), t)
+        max_f = friction * ni[j]
+        new = jnp.clip(ti[j] - c["tangent_mass"][j] * vt, -max_f, max_f)
+        lam = jnp.where(active, new - ti[j], 0.0)
+        p = (lam * t[0], lam * t[1])
+        v = _s_axpy(v, mb, p)
+        w = w + ib * _s_cross(rb[j], p)
+        new_ti.append(jnp.where(active, new, ti[j]))
+    # normal, single point (also the reduced ill-conditioned case)
+    vn = _s_dot(_s_velocity_at(v, w, rb[0]), n)
+    new0 = jnp.maximum(ni[0] - c["normal_mass"][0] * vn, 0.0)
+    single = count == 1
+    lam = jnp.where(single, new0 - ni[0], 0.0)
+    p = (lam * n[0], lam * n[1])
+    v1 = _s_axpy(v, mb, p)
+    w1 = w + ib * _s_cross(rb[0], p)
+    # two-point block solver (b2ContactSolver's LCP cases)
+    a0, a1 = ni
+    k11, k12, k22 = c["k11"], c["k12"], c["k22"]
+    b0 = _s_dot(_s_velocity_at(v, w, rb[0]), n) - (k11 * a0 + k12 * a1)
+    b1 = _s_dot(_s_velocity_at(v, w, rb[1]), n) - (k12 * a0 + k22 * a1)
+    x0 = -(c["nm11"] * b0 + c["nm12"] * b1)
+    x1 = -(c["nm12"] * b0 + c["nm22"] * b1)
+    case1 = (x0 >= 0.0) & (x1 >= 0.0)
+    y0 = -c["normal_mass"][0] * b0
+    case2 = (y0 >= 0.0) & (k12 * y0 + b1 >= 0.0)
+    z1 = -c["normal_mass"][1] * b1
+    case3 = (z1 >= 0.0) & (k12 * z1 + b0 >= 0.0)
+    case4 = (b0 >= 0.0) & (b1 >= 0.0)
+    sol0 = jnp.where(case1, x0, jnp.where(case2, y0, 0.0))
+    sol1 = jnp.where(case1, x1, jnp.where(case2, 0.0, jnp.where(case3, z1, 0.0)))
+    block = c["block"]
+    blk = block & (case1 | case2 | case3 | case4)
+    d0 = jnp.where(blk, sol0 - a0, 0.0)
+    d1 = jnp.where(blk, sol1 - a1, 0.0)
+    p0 = (d0 * n[0], d0 * n[1])
+    p1 = (d1 * n[0], d1 * n[1])
+    v2 = (v[0] + mb * (p0[0] + p1[0]), v[1] + mb * (p0[1] + p1[1]))
+    w2 = w + ib * (_s_cross(rb[0], p0) + _s_cross(rb[1], p1))
+    v = _s_where(block, v2, v1)
+    w = jnp.where(block, w2, w1)
+    n0 = jnp.where(block, jnp.where(blk, sol0, a0), jnp.where(single, new0, a0))
+    n1 = jnp.where(block, jnp.where(blk, sol1, a1), a1)
+    return v, w, (n0, n1), tuple(new_ti)
+
+
+def _pairs(a):
+    """[2, N_SLOTS, 2] array -> nested tuples of scalars [leg][slot] (pt0, pt1)."""
+    return tuple(
+        tuple((a[leg, slot, 0], a[leg, slot, 1]) for slot in range(N_SLOTS)) for leg in range(2)
+    )
+
+
+def _velocity_sweeps(vel, w, impulse, motor_impulse, jc, max_motor, n_joint_only, contacts, unroll):
+    """Box2D's velocity iterations: `n_joint_only` sweeps of the two joints, then (if
+    `contacts` = (cc, ni, ti, friction, n_full)) `n_full` sweeps of joints then contacts.
+
+    vel [3, 2], w [3], impulse [2, 3], motor_impulse [2]; cc per (leg, slot), ni/ti
+    [2, 2, 2]. Returns vel, w, impulse, motor_impulse, ni, ti (ni/ti None without
+    contacts)."""
+    ma, ia, mb, ib = jc["ma"], jc["ia"], jc["mb"], jc["ib"]
+    block = bool(jc["block_motor"])
+    joints = [_joint_consts(jc, j) for j in range(2)]
+    bodies = (
+        (vel[0, 0], vel[0, 1]), w[0],
+        (vel[1, 0], vel[1, 1]), w[1],
+        (vel[2, 0], vel[2, 1]), w[2],
+    )  # fmt: skip
+    jimp = tuple((impulse[j, 0], impulse[j, 1], impulse[j, 2]) for j in range(2))
+    motor = (motor_impulse[0], motor_impulse[1])
+
+    def joint_sweep(bodies, jimp, motor):
+        va, wa, vb0, wb0, vb1, wb1 = bodies
+        legs_v, legs_w = [vb0, vb1], [wb0, wb1]
+        jimp, motor = list(jimp), list(motor)
+        for j in (1, 0):  # Box2D's island order: the joint of leg 1 first
+            va, wa, legs_v[j], legs_w[j], jimp[j], motor[j] = _s_joint_velocity(
+                va, wa, legs_v[j], legs_w[j], jimp[j], motor[j], joints[j],
+                ma, ia, mb, ib, max_motor, block,
+            )  # fmt: skip
+        return (va, wa, legs_v[0], legs_w[0], legs_v[1], legs_w[1]), tuple(jimp), tuple(motor)
+
+    def joints_only(_, carry):
+        return joint_sweep(*carry)
+
+    carry = _loop(n_joint_only, joints_only, (bodies, jimp, motor), unroll)
+    ni = ti = None
+    if contacts is not None:
+        cc, ni_arr, ti_arr, friction, n_full = contacts
+        mans = [[_contact_consts(cc, leg, slot) for slot in range(N_SLOTS)] for leg in range(2)]
+        ni0 = _pairs(ni_arr)
+        ti0 = _pairs(ti_arr)
+
+        def full_sweep(_, carry):
+            (bodies, jimp, motor), ni, ti = carry
+            bodies, jimp, motor = joint_sweep(bodies, jimp, motor)
+            bodies = list(bodies)
+            ni, ti = [list(x) for x in ni], [list(x) for x in ti]
+            for leg in range(2):
+                v, wl = bodies[2 + 2 * leg], bodies[3 + 2 * leg]
+                for slot in range(N_SLOTS):
+                    v, wl, ni[leg][slot], ti[leg][slot] = _s_contact_velocity(
+                        v, wl, mans[leg][slot], ni[leg][slot], ti[leg][slot], mb, ib, friction
+                    )
+                bodies[2 + 2 * leg], bodies[3 + 2 * leg] = v, wl
+            ni = tuple(tuple(x) for x in ni)
+            ti = tuple(tuple(x) for x in ti)
+            return (tuple(bodies), jimp, motor), ni, ti
+
+        carry, ni, ti = _loop(n_full, full_sweep, (carry, ni0, ti0), unroll)
+        ni = jnp.asarray([[list(p) for p in leg] for leg in ni], F32)
+        ti = jnp.asarray([[list(p) for p in leg] for leg in ti], F32)
+    (va, wa, vb0, wb0, vb1, wb1), jimp, motor = carry
+    vel = jnp.asarray([list(va), list(vb0), list(vb1)], F32)
+    w = jnp.stack([wa, wb0, wb1])
+    impulse = jnp.asarray([list(x) for x in jimp], F32)
+    motor_impulse = jnp.stack(list(motor))
+    return vel, w, impulse, motor_impulse, ni, ti
 
 
 # ----------------------------------------------------------------------------- the step
@@ -760,20 +898,8 @@ def _step_in_air(bodies, mem, params, vel_iters, pos_iters, unroll):
     ma, ia, mb, ib = inv_m[0], inv_i[0], inv_m[1], inv_i[1]
     max_motor = dt * jnp.asarray(params.motor_torque, F32)
 
-    def vel_iter(_, carry):
-        vel, w, impulse, motor_impulse = carry
-        va, wa = vel[0], w[0]
-        legs_v, legs_w = [vel[1], vel[2]], [w[1], w[2]]
-        for j in (1, 0):
-            va, wa, legs_v[j], legs_w[j], impulse, motor_impulse = _solve_joint_velocity(
-                j, va, wa, legs_v[j], legs_w[j], jc, impulse, motor_impulse, max_motor
-            )
-        vel = jnp.stack([va, legs_v[0], legs_v[1]])
-        w = jnp.stack([wa, legs_w[0], legs_w[1]])
-        return vel, w, impulse, motor_impulse
-
-    vel, w, impulse, motor_impulse = _loop(
-        vel_iters, vel_iter, (vel, w, impulse, motor_impulse), unroll
+    vel, w, impulse, motor_impulse, _, _ = _velocity_sweeps(
+        vel, w, impulse, motor_impulse, jc, max_motor, vel_iters, None, unroll
     )
     vel, w, com, ang = _integrate(bodies, vel, w, dt)
 
@@ -939,53 +1065,15 @@ def step(
     )
     ma, ia, mb, ib = inv_m[0], inv_i[0], inv_m[1], inv_i[1]
     max_motor = dt * jnp.asarray(params.motor_torque, F32)
-    cc_v = dict(cc, friction=jnp.full((2,), friction, F32))
-
-    def vel_iter(_, carry):
-        vel, w, impulse, motor_impulse, ni, ti = carry
-        va, wa = vel[0], w[0]
-        legs_v = [vel[1], vel[2]]
-        legs_w = [w[1], w[2]]
-        for j in (1, 0):  # Box2D's island order: the joint of leg 1 first
-            va, wa, legs_v[j], legs_w[j], impulse, motor_impulse = _solve_joint_velocity(
-                j, va, wa, legs_v[j], legs_w[j], jc, impulse, motor_impulse, max_motor
-            )
-        lv, lw, ni, ti = jax.vmap(_solve_contact_velocity, in_axes=(0, 0, 0, 0, 0, None, None))(
-            jnp.stack(legs_v), jnp.stack(legs_w), cc_v, ni, ti, mb, ib
-        )
-        legs_v = [lv[0], lv[1]]
-        legs_w = [lw[0], lw[1]]
-        vel = jnp.stack([va, legs_v[0], legs_v[1]])
-        w = jnp.stack([wa, legs_w[0], legs_w[1]])
-        return vel, w, impulse, motor_impulse, ni, ti
-
     # Box2D sweeps joints then contacts `vel_iters` times. Contacts only act on legs
     # with manifold points, so the first sweeps may skip them when `contact_iters` is
     # smaller: in free flight this is exactly Box2D's scheme, on the ground the joints
     # start the contact sweeps close to their solution.
     contact_iters = min(params.contact_iterations, vel_iters)
-
-    def joint_iter(_, carry):
-        vel, w, impulse, motor_impulse = carry
-        va, wa = vel[0], w[0]
-        legs_v, legs_w = [vel[1], vel[2]], [w[1], w[2]]
-        for j in (1, 0):
-            va, wa, legs_v[j], legs_w[j], impulse, motor_impulse = _solve_joint_velocity(
-                j, va, wa, legs_v[j], legs_w[j], jc, impulse, motor_impulse, max_motor
-            )
-        return (
-            jnp.stack([va, legs_v[0], legs_v[1]]),
-            jnp.stack([wa, legs_w[0], legs_w[1]]),
-            (impulse),
-            motor_impulse,
-        )
-
-    vel, w, impulse, motor_impulse = _loop(
-        vel_iters - contact_iters, joint_iter, (vel, w, impulse, motor_impulse), unroll
-    )
-    vel, w, impulse, motor_impulse, ni, ti = _loop(
-        contact_iters, vel_iter, (vel, w, impulse, motor_impulse, ni, ti), unroll
-    )
+    vel, w, impulse, motor_impulse, ni, ti = _velocity_sweeps(
+        vel, w, impulse, motor_impulse, jc, max_motor, vel_iters - contact_iters,
+        (cc, ni, ti, friction, contact_iters), unroll,
+    )  # fmt: skip
 
     # 4. integrate positions with Box2D's per-step caps
     vel, w, com, ang = _integrate(bodies, vel, w, dt)
@@ -1145,13 +1233,23 @@ def _leg_time_of_impact(start, end, terrain, params, inv_m, inv_i, friction, vel
         m2 = jax.tree.map(lambda x: jnp.stack([x, x]), m)
         ccon = _contact_constraints(tmp, m2, inv_m, inv_i, friction)
         ccon = jax.tree.map(lambda x: x[0] if jnp.ndim(x) else x, ccon)
-        zeros = jnp.zeros((N_SLOTS, 2), F32)
+        mans = [_contact_consts(ccon, None, slot) for slot in range(N_SLOTS)]
+        zero = jnp.zeros((), F32)
 
         def body(_, carry):
             v, w, ni, ti = carry
-            return _solve_contact_velocity(v, w, ccon, ni, ti, mb, ib)
+            ni, ti = list(ni), list(ti)
+            for slot in range(N_SLOTS):
+                v, w, ni[slot], ti[slot] = _s_contact_velocity(
+                    v, w, mans[slot], ni[slot], ti[slot], mb, ib, friction
+                )
+            return v, w, tuple(ni), tuple(ti)
 
-        v2_, w2_, _, _ = _loop(params.toi_velocity_iterations, body, (v, w, zeros, zeros), False)
+        none = tuple((zero, zero) for _ in range(N_SLOTS))
+        v2_, w2_, _, _ = _loop(
+            params.toi_velocity_iterations, body, ((v[0], v[1]), w, none, none), False
+        )
+        v2_ = jnp.stack(v2_)
         h = (1.0 - alpha) * dt
         touch = jnp.any((seg[:, None] == jnp.arange(N_SEGMENTS)) & (has_points & need)[:, None], 0)
         return (
