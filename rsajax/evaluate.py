@@ -1031,13 +1031,20 @@ def matrix_copilots(args: argparse.Namespace) -> dict[str, Copilot | None]:
     return rows
 
 
+def paper_world(world_name: str) -> str:
+    """The world whose paper table scores `world_name`: a `<world>_paper` variant (the
+    reference simulator's quirks, e.g. drone_reacher_paper) is scored against <world>."""
+    base = world_name.removesuffix("_paper")
+    return base if base in paper.PAPER_TABLES else world_name
+
+
 def _paper_cell(world_name: str, metric: str, row: str, pilot: str) -> float | None:
-    return paper.paper_value(world_name, metric, row.split(" ")[0], pilot)
+    return paper.paper_value(paper_world(world_name), metric, row.split(" ")[0], pilot)
 
 
 def matrix_markdown(world_name: str, cells: dict, pilots: Sequence[str], seconds: float) -> str:
     """Three Markdown tables (success, crash, return), ours beside the paper's."""
-    has_paper = world_name in paper.PAPER_TABLES
+    has_paper = paper_world(world_name) in paper.PAPER_TABLES
     lines = []
     for metric, label in (
         ("success", "success rate"),
@@ -1070,7 +1077,7 @@ def matrix_markdown(world_name: str, cells: dict, pilots: Sequence[str], seconds
                     out.append("-" if ref is None else f"{ref:g}")
             lines.append("| " + " | ".join(out) + " |")
         lines.append("")
-    if has_paper and not paper.RETURNS_COMPARABLE.get(world_name, True):
+    if has_paper and not paper.RETURNS_COMPARABLE.get(paper_world(world_name), True):
         lines.append(
             "The paper's drone return column is not this goal return (spec-training.md): "
             "compare rates only."
@@ -1141,7 +1148,7 @@ def run_matrix(args: argparse.Namespace) -> dict:
         "seconds": total,
         "device": str(jax.devices()[0]),
         "cells": cells,
-        "paper": paper.PAPER_TABLES.get(args.env),
+        "paper": paper.PAPER_TABLES.get(paper_world(args.env)),
     }
     _write_json(stem.with_suffix(".json"), payload)
     with open(stem.with_suffix(".csv"), "w", newline="") as f:
@@ -1199,7 +1206,7 @@ def run_matrix(args: argparse.Namespace) -> dict:
         path = plots.outcome_bars(
             cells,
             Path(args.plots) / f"{args.env}_matrix_bars.png",
-            paper=paper.PAPER_TABLES.get(args.env),
+            paper=paper.PAPER_TABLES.get(paper_world(args.env)),
             title=f"{args.env}: {args.episodes} episodes per bar",
         )
         print(f"wrote {path}")
@@ -1291,7 +1298,7 @@ def _single_plots(args, pilot, copilot, summary, result, baseline) -> None:
     path = plots.outcome_bars(
         rows,
         out / f"{args.env}_{args.pilot}_bars.png",
-        paper=paper.PAPER_TABLES.get(args.env),
+        paper=paper.PAPER_TABLES.get(paper_world(args.env)),
         title=f"{args.env}, {args.episodes} episodes per bar",
     )
     print(f"wrote {path}")

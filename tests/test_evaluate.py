@@ -340,6 +340,29 @@ def test_matrix_markdown_puts_paper_beside_ours():
     assert "took 12 s" in text
 
 
+def test_paper_variant_is_scored_against_its_world_table():
+    # drone_reacher_paper (the reference's Coriolis quirk) reproduces Table II, so its
+    # matrix puts Table II beside it; worlds without a table stay without one.
+    assert ev.paper_world("drone_reacher_paper") == "drone_reacher"
+    assert ev.paper_world("drone_reacher") == "drone_reacher"
+    assert ev.paper_world("drone_stabilizer_paper") == "drone_stabilizer_paper"
+    summary = stats.summarize(
+        ev.EvalResult(
+            success=np.array([1, 0], bool),
+            crash=np.array([0, 1], bool),
+            timeout=np.zeros(2, bool),
+            unfinished=np.zeros(2, bool),
+            goal_return=np.array([1.0, -1.0]),
+            length=np.full(2, 10),
+            residual_norm=np.zeros(2),
+            applied_change_norm=np.zeros(2),
+        )
+    )
+    text = ev.matrix_markdown("drone_reacher_paper", {"none": {"noisy": summary}}, ["noisy"], 1.0)
+    assert "| 0.772 |" in text and "| 0.212 |" in text  # Table II's none / noisy cell
+    assert "compare rates only" in text
+
+
 def test_unions_share_one_compile_and_pick_members():
     world = _ScriptedWorld()
     params = world.default_params()
