@@ -39,6 +39,7 @@ __all__ = [
     "validate",
     "save",
     "derived",
+    "check_device_split",
 ]
 
 
@@ -169,6 +170,10 @@ class TrainConfig:
     """Seed of the run's key (the key then lives in the train state)."""
     total_steps: int = 100_000_000
     """Env steps to train for (rounded up to whole updates)."""
+    n_devices: int = 1
+    """Devices the envs are split over (data parallel: params replicated, gradients
+    all-reduced); 0 = all of `jax.devices()`. env.n_envs and ppo.minibatch_size must
+    divide evenly by it."""
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
     """The training world."""
     pilot: PilotConfig = dataclasses.field(default_factory=PilotConfig)
@@ -373,6 +378,10 @@ def validate(config: TrainConfig) -> None:
     ):
         _require(v <= MAX_STEPS, key, f"must be <= {MAX_STEPS:,d} (int32 step counter), got {v}")
 
+    _require(c.n_devices >= 0, "n_devices", f"must be >= 0 (0 = all devices), got {c.n_devices}")
+    if c.n_devices > 0:  # 0 is resolved (and checked) where the devices are known
+        check_device_split(c, c.n_devices)
+
     e = c.env
     from rsajax.envs import names as world_names  # light: the registry imports no world
 
@@ -471,6 +480,21 @@ def validate(config: TrainConfig) -> None:
     _require(
         lg.keep_checkpoints >= 1, "log.keep_checkpoints", f"must be >= 1, got {lg.keep_checkpoints}"
     )
+
+
+def check_device_split(config: TrainConfig, n_devices: int) -> None:
+    """Raise `ConfigError` unless the envs and every minibatch split evenly over
+    `n_devices` devices (each device steps n_envs / n envs and computes its share of
+    each minibatch's gradient)."""
+    for key, size in (
+        ("env.n_envs", config.env.n_envs),
+        ("ppo.minibatch_size", config.ppo.minibatch_size),
+    ):
+        _require(
+            size % n_devices == 0,
+            key,
+            f"{size} does not split evenly over n_devices = {n_devices} devices",
+        )
 
 
 def derived(config: TrainConfig) -> types.SimpleNamespace:

@@ -20,6 +20,9 @@ Schedules are functions of the env steps taken before the update:
   zero-headed copilot; forced to exactly 0), and only the value net trains;
 - the multiplier stays frozen while env_steps < lagrange.start_step;
 - both learning rates are multiplied by lr_decay_factor every lr_decay_every env steps.
+
+With `n_devices` other than 1 the envs are split over several devices and the gradients
+all-reduced (the "devices" section below; docs/training.md, "Several devices and hosts").
 """
 
 from __future__ import annotations
@@ -29,8 +32,11 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from rsajax import copilot as cp
 from rsajax import losses, pilots
@@ -47,6 +53,7 @@ __all__ = [
     "make_pilot",
     "fuel_term",
     "batched_autoreset_step",
+    "env_mesh",
     "METRIC_NAMES",
 ]
 
@@ -299,6 +306,60 @@ def _adam(eps: float, max_grad_norm: float | None = None):
     return optax.chain(*parts, optax.scale_by_adam(eps=eps))
 
 
+# ----------------------------------------------------------------------------- devices
+#
+# Data parallelism is left to GSPMD: the env-batched arrays are constrained to be split
+# along their env axis over a 1-D mesh ("envs"), everything else (params, optimiser
+# state, keys, counters) to be replicated. XLA then runs each device's envs locally and
+# turns the minibatch means (loss, advantage normalisation, metrics) into all-reduces;
+# the updated params come out identical on every device. With one device no constraint
+# is added at all, so the single-device program is exactly the unsharded one.
+
+ENV_AXIS = "envs"
+# TrainState fields whose leaves lead with the env axis [n_envs, ...]
+_ENV_BATCHED_FIELDS = ("env_state", "pilot_state", "pilot_action", "episode_return",
+                       "episode_cost_return")  # fmt: skip
+
+
+def env_mesh(config: TrainConfig) -> Mesh | None:
+    """The mesh of `config.n_devices` devices (0: all of `jax.devices()`) with the one
+    axis "envs", or None for a single device. Raises ConfigError when more devices are
+    asked for than exist or the envs / minibatches do not split evenly."""
+    from rsajax.config import ConfigError, check_device_split
+
+    available = jax.devices()
+    n = config.n_devices or len(available)
+    if n > len(available):
+        raise ConfigError(
+            f"n_devices: {n} requested, {len(available)} available ({available[0].platform})"
+        )
+    check_device_split(config, n)
+    if n == 1:
+        return None
+    return Mesh(np.asarray(available[:n]), (ENV_AXIS,))
+
+
+def _constrain(mesh: Mesh | None, tree: Any, spec: P) -> Any:
+    if mesh is None:
+        return tree
+    sharding = NamedSharding(mesh, spec)
+    return jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, sharding), tree)
+
+
+def _over_envs(mesh: Mesh | None, tree: Any, axis: int = 0) -> Any:
+    """Split every leaf of `tree` along `axis` (its env / batch axis) over the mesh."""
+    return _constrain(mesh, tree, P(*([None] * axis), ENV_AXIS))
+
+
+def _place_train_state(mesh: Mesh | None, ts: TrainState) -> TrainState:
+    """Env-batched fields split over the devices, the rest replicated."""
+    if mesh is None:
+        return ts
+    batched = {f: _over_envs(mesh, getattr(ts, f)) for f in _ENV_BATCHED_FIELDS}
+    rest = _constrain(mesh, ts.replace(**{f: None for f in _ENV_BATCHED_FIELDS}), P())
+    return rest.replace(**batched)
+
+
 _TRAINERS: dict = {}
 
 
@@ -326,6 +387,7 @@ def _build_trainer(config: TrainConfig, pilot) -> Trainer:
     if pilot is None:
         pilot = make_pilot(config, world, world_params)
     obs_size, act_size = world.observation_size, world.action_size
+    mesh = env_mesh(config)  # None on one device: no sharding constraints at all
     optimiser = _adam(ppo.adam_eps, ppo.max_grad_norm)
     lambda_optimiser = _adam(ppo.adam_eps)
     v_reset = jax.vmap(world.reset, in_axes=(0, None))
@@ -347,7 +409,7 @@ def _build_trainer(config: TrainConfig, pilot) -> Trainer:
         pilot_action, pilot_state = pilot.act(pilot.params, pilot_state, env_state.obs, k_pilot_act)
         lambda_param = losses.lagrange_param_init(lag.init)
         zeros = jnp.zeros((n_envs,), jnp.float32)
-        return TrainState(
+        ts = TrainState(
             copilot=copilot,
             opt_state=optimiser.init({"policy": copilot.policy, "value": copilot.value}),
             lambda_param=lambda_param,
@@ -362,6 +424,7 @@ def _build_trainer(config: TrainConfig, pilot) -> Trainer:
             update=jnp.zeros((), jnp.int32),
             env_steps=jnp.zeros((), jnp.int32),
         )
+        return _place_train_state(mesh, ts)
 
     def current_lambda(ts: TrainState) -> jax.Array:
         if lag.method == "lagrangian":
@@ -434,7 +497,8 @@ def _build_trainer(config: TrainConfig, pilot) -> Trainer:
                 ep_ret * (1.0 - done),
                 ep_cost * (1.0 - done),
             )
-            return carry, transition
+            # each device keeps stepping its own envs (and records their transitions)
+            return _over_envs(mesh, carry), _over_envs(mesh, transition)
 
         key, k_roll = jax.random.split(ts.key)
         carry = (ts.env_state, ts.pilot_state, ts.pilot_action, ts.episode_return,
@@ -567,6 +631,10 @@ def _build_trainer(config: TrainConfig, pilot) -> Trainer:
             k_perm, k_mb = jax.random.split(key)
             perm = jax.random.permutation(k_perm, batch)
             shuffled = jax.tree.map(lambda x: x[perm].reshape((n_mb, mb_size) + x.shape[1:]), data)
+            # each device takes its share of every minibatch: the gradient of the mean
+            # loss becomes a sum of per-device parts (an all-reduce); the minibatches
+            # themselves hold the same transitions as on one device
+            shuffled = _over_envs(mesh, shuffled, axis=1)
             return jax.lax.scan(minibatch_step, carry, (shuffled, jax.random.split(k_mb, n_mb)))
 
         key, k_epochs = jax.random.split(ts.key)
@@ -627,8 +695,12 @@ def _build_trainer(config: TrainConfig, pilot) -> Trainer:
         )
         return ts, {k: metrics[k] for k in METRIC_NAMES}
 
+    def placed_update(ts: TrainState, _):
+        ts, metrics = update(_place_train_state(mesh, ts), None)
+        return _place_train_state(mesh, ts), metrics
+
     def run_updates(ts: TrainState, n_updates: int):
-        return jax.lax.scan(update, ts, None, length=n_updates)
+        return jax.lax.scan(placed_update, ts, None, length=n_updates)
 
     jitted = jax.jit(run_updates, static_argnums=1)
 
