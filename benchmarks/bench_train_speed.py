@@ -1,110 +1,147 @@
-"""Training throughput of constrained residual PPO: env steps per second, compilation apart.
+"""Training env steps per second of constrained residual PPO against the number of envs.
 
+    python benchmarks/bench_train_speed.py --json train.json
     python benchmarks/bench_train_speed.py --config configs/lunar_default.yaml \\
         --n-envs 8,32 --updates 2 --json out.json [--set ppo.rollout_steps=128 ...]
 
-For every env count it builds the trainer, runs one chunk of `--updates` updates (compile
-+ run), then the same chunk again from the resulting state (run only, timed), and
-reports steps/s = updates * n_envs * rollout_steps / seconds of the second call. The
-minibatch size is kept when it divides the batch, else set to batch / (batch //
-minibatch). Prints a table and writes JSON (machine, versions, config, figures).
+For every config (`--config`, comma-separated or repeated; default the lunar and drone
+presets) and env count, it builds the trainer (`rsajax.crppo.make_trainer`), compiles a
+chunk of `--updates` updates ahead of time (`jax.jit(...).lower(...).compile()`, the
+compile time reported apart), runs it once to warm up and then `--repeats` times from
+the state it reached, and reports steps/s = updates * n_envs * rollout_steps / median
+seconds. The minibatch size is kept when it divides the batch, else the largest divisor
+of the batch below it (benchlib.fit_minibatch). Every other setting is the preset's
+(`--set` overrides); the warm-up phase is skipped (`ppo.warmup_steps=0`) so the timed
+updates train the policy as most of a run does.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import sys
 import time
 
+import benchlib
 
-def measure(config, updates: int) -> dict:
+CONFIGS = ("configs/lunar_default.yaml", "configs/drone_noisy.yaml")
+
+
+def bench_config(path: str, n_envs: int, overrides=()):
+    """The config at `path` with `n_envs` envs, a fitting minibatch, no warm-up phase."""
+    from rsajax import config as config_lib
+
+    path = benchlib.config_path(path)
+    # minibatch 1 divides any batch, so this load validates whatever the env count
+    base = config_lib.load(path, [*overrides, f"env.n_envs={n_envs}", "ppo.minibatch_size=1"])
+    wanted = config_lib.load(path).ppo.minibatch_size
+    for item in overrides:  # the last override of the minibatch size wins, as in load
+        key, _, value = item.partition("=")
+        if key.strip() == "ppo.minibatch_size":
+            wanted = int(value)
+    batch = n_envs * base.ppo.rollout_steps
+    minibatch = benchlib.fit_minibatch(batch, wanted)
+    sets = ["ppo.warmup_steps=0", *overrides, f"env.n_envs={n_envs}"]
+    return config_lib.load(path, sets + [f"ppo.minibatch_size={minibatch}"])
+
+
+def measure(config, updates: int, repeats: int, pilot=None) -> dict:
     import jax
 
     from rsajax import crppo
     from rsajax.config import derived
 
     d = derived(config)
-    t0 = time.perf_counter()
-    trainer = crppo.make_trainer(config)
-    state = trainer.init(jax.random.PRNGKey(config.seed))
-    jax.block_until_ready(state)
-    t1 = time.perf_counter()
-    state, metrics = trainer.run_chunk(state, updates)
-    jax.block_until_ready((state, metrics))
-    t2 = time.perf_counter()
-    state, metrics = trainer.run_chunk(state, updates)
-    jax.block_until_ready((state, metrics))
-    t3 = time.perf_counter()
+    start = time.perf_counter()
+    trainer = crppo.make_trainer(config, pilot)
+    state = benchlib.block(trainer.init(jax.random.PRNGKey(config.seed)))
+    init_s = time.perf_counter() - start
+    start = time.perf_counter()
+    compiled = jax.jit(trainer.run_updates, static_argnums=1).lower(state, updates).compile()
+    compile_s = time.perf_counter() - start
+    box = {"state": state}
+
+    def call():
+        box["state"], box["metrics"] = benchlib.block(compiled(box["state"]))
+
+    call()  # warm-up
+    median, times = benchlib.median_time(call, repeats)
     steps = updates * d.batch_size
-    run_s = t3 - t2
+    chunk_flops = benchlib.cost_flops(compiled)
     return {
+        "world": config.env.name,
+        "pilot": trainer.pilot.name,
         "n_envs": config.env.n_envs,
         "rollout_steps": config.ppo.rollout_steps,
         "minibatch_size": config.ppo.minibatch_size,
+        "n_minibatches": d.n_minibatches,
         "epochs": config.ppo.epochs,
+        "hidden": list(config.ppo.hidden),
         "updates_timed": updates,
-        "steps_timed": steps,
-        "init_s": round(t1 - t0, 3),
-        "compile_and_first_chunk_s": round(t2 - t1, 3),
-        "compile_s_estimate": round((t2 - t1) - run_s, 3),
-        "run_s": round(run_s, 3),
-        "steps_per_s": round(steps / run_s, 1),
-        "final_value_loss": float(metrics["value_loss"][-1]),
+        "steps_per_call": steps,
+        "init_s": round(init_s, 3),
+        "compile_s": round(compile_s, 3),
+        "times_s": [round(t, 4) for t in times],
+        "median_s": median,
+        "steps_per_s": steps / median,
+        # XLA's estimate for the compiled chunk; loops (scans) may be counted once, not
+        # per trip: bench_ceiling.py counts per env step from loop-free pieces as well.
+        "flops_per_call_xla": chunk_flops,
+        "final_value_loss": float(box["metrics"]["value_loss"][-1]),
     }
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--config", default="configs/lunar_default.yaml")
-    p.add_argument("--n-envs", default="8,32", help="comma-separated env counts")
-    p.add_argument("--updates", type=int, default=2, help="updates per timed chunk")
+    p.add_argument("--config", action="append", default=None, help="preset(s), comma-separated")
+    p.add_argument("--n-envs", default="16,64", help="comma-separated env counts")
+    p.add_argument("--updates", type=int, default=1, help="updates per timed call")
+    p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--json", help="write the results here")
     args = p.parse_args(argv)
-
-    import jax
-
-    from rsajax import config as config_lib
-
-    results = []
-    for n_envs in [int(x) for x in args.n_envs.split(",")]:
-        base = config_lib.load(args.config, args.set)
-        wanted = base.ppo.minibatch_size
-        batch = n_envs * base.ppo.rollout_steps
-        minibatch = wanted if batch % wanted == 0 else batch // max(1, batch // wanted)
-        while batch % minibatch:
-            minibatch -= 1
-        config = config_lib.load(
-            args.config, args.set + [f"env.n_envs={n_envs}", f"ppo.minibatch_size={minibatch}"]
+    if args.updates < 1:
+        p.error("--updates must be >= 1")
+    configs = [c for arg in (args.config or [",".join(CONFIGS)]) for c in arg.split(",") if c]
+    sizes = benchlib.parse_sizes(args.n_envs)
+    m = benchlib.machine()
+    rows = []
+    for path in configs:
+        for n in sizes:
+            config = bench_config(path, n, args.set)
+            r = dict(config=path, **measure(config, args.updates, args.repeats))
+            rows.append(r)
+            benchlib.write_json(args.json, "train_speed", m, False, overrides=args.set, rows=rows)
+            print(
+                f"  {path} {n} envs x {r['rollout_steps']}: {r['steps_per_s']:,.0f} steps/s "
+                f"(compile {r['compile_s']:.1f} s)",
+                file=sys.stderr,
+                flush=True,
+            )
+    print(f"# Training env steps/s, medians of {args.repeats}: {benchlib.machine_line(m)}")
+    print(
+        benchlib.table(
+            ["config", "envs x rollout", "epochs x minibatches", "steps/s", "compile s"],
+            [
+                (
+                    r["config"],
+                    f"{r['n_envs']} x {r['rollout_steps']}",
+                    f"{r['epochs']} x {r['n_minibatches']}",
+                    r["steps_per_s"],
+                    r["compile_s"],
+                )
+                for r in rows
+            ],
         )
-        r = measure(config, args.updates)
-        results.append(r)
-        print(
-            f"n_envs {r['n_envs']:>5}  batch {batch:>7}  compile ~{r['compile_s_estimate']:7.1f} s"
-            f"  run {r['run_s']:7.2f} s  {r['steps_per_s']:>10,.0f} steps/s",
-            flush=True,
-        )
-    out = {
-        "benchmark": "train_speed",
-        "config": args.config,
-        "overrides": args.set,
-        "machine": {
-            "platform": platform.platform(),
-            "processor": platform.processor(),
-            "cpu_count": os.cpu_count(),
-            "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
-            "jax_backend": jax.default_backend(),
-            "devices": [str(dev) for dev in jax.devices()],
-        },
-        "versions": {"jax": jax.__version__, "python": sys.version.split()[0]},
-        "results": results,
-    }
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=2)
+    )
+    benchlib.write_json(
+        args.json,
+        "train_speed",
+        m,
+        overrides=args.set,
+        updates=args.updates,
+        repeats=args.repeats,
+        rows=rows,
+    )
     return 0
 
 

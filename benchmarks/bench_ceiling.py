@@ -1,0 +1,304 @@
+"""How close the lunar pipeline runs to its own network cost: the zero-cost-world ceiling.
+
+In one run, on one device:
+1. training steps/s of a preset (default configs/lunar_default.yaml) and of its twin on
+   the zero-cost affine world (envs/affine.py: a 4x4 matrix step) with everything else
+   the same: env count, rollout length, minibatch size and count, epochs, hidden sizes,
+   the pilot's surrogate kind; the ratio preset / twin is how much of the ceiling the
+   preset reaches. The same for the rollout alone (no update);
+2. the FLOPs per env step of training: by hand from the layer sizes (dense layers only:
+   2*in*out per sample forward, 3x that for forward+backward), and from XLA's cost
+   analysis of loop-free pieces (the rollout's networks on a batch, one minibatch's
+   gradient) and of the whole compiled chunk (which may count a scan's body once);
+3. the measured rate of a float32 matmul shaped like the update's layers
+   ([minibatch, hidden] @ [hidden, hidden]) and of a large one ([1024]^3), each a
+   chain of `--matmul-chain` products in one jitted loop so dispatch does not count;
+   achieved fraction = FLOPs per step * steps/s / matmul rate.
+
+The twin's copilot reads 8 inputs (affine obs 7 - goal 1 + action 2) where the lander's
+reads 32 (31 - 1 + 2), and its pilot has no network where the preset's may: the hand
+count is given for both, so the ceiling is the twin's network cost, not the preset's.
+
+    python benchmarks/bench_ceiling.py --json ceiling.json
+    python benchmarks/bench_ceiling.py --n-envs 32 --set ppo.rollout_steps=256
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import bench_rollout_speed
+import bench_train_speed
+import benchlib
+
+
+def affine_twin(config):
+    """The same config on the affine world (no lunar fuel term, the affine expert)."""
+    import dataclasses
+
+    env = dataclasses.replace(config.env, name="affine", fuel_term=False)
+    return dataclasses.replace(config, env=env)
+
+
+def _kernel_macs(tree) -> int:
+    """Sum over the dense kernels in a params tree of prod(kernel shape): multiply-adds
+    per sample (a stacked [K, in, out] kernel counts all K models, as imitation runs all)."""
+    import jax
+    import numpy as np
+
+    total = 0
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        if getattr(path[-1], "key", None) == "kernel":
+            total += int(np.prod(np.shape(leaf)))
+    return total
+
+
+def hand_flops(config, pilot=None) -> dict:
+    """Dense-layer FLOPs per env step of training, from the layer sizes."""
+    import jax
+    from rsajax.envs import make
+
+    from rsajax import copilot as cp
+    from rsajax import crppo
+
+    world, params = make(config.env.name)
+    if pilot is None:
+        pilot = crppo.make_pilot(config, world, params)
+    family = cp.world_family(config.env.name)
+    copilot = cp.init_copilot(
+        jax.random.PRNGKey(0),
+        family,
+        world.observation_size,
+        world.action_size,
+        tuple(config.ppo.hidden),
+    )
+    policy_fwd = 2 * _kernel_macs(copilot.policy)
+    value_fwd = 2 * _kernel_macs(copilot.value)
+    pilot_fwd = 2 * _kernel_macs(pilot.params)
+    rollout = policy_fwd + value_fwd + pilot_fwd
+    update = config.ppo.epochs * 3 * (policy_fwd + value_fwd)
+    n_in = world.observation_size - len(cp.obs_spec(family)[1]) + world.action_size
+    return {
+        "copilot_inputs": n_in,
+        "policy_forward": policy_fwd,
+        "value_forward": value_fwd,
+        "pilot_forward": pilot_fwd,
+        "rollout_per_step": rollout,
+        "update_per_step": update,
+        "train_per_step": rollout + update,
+    }
+
+
+def xla_flops(config, pilot=None) -> dict:
+    """XLA's cost analysis of loop-free pieces, per env step: the rollout's networks on
+    a batch of n_envs, and one minibatch's forward+backward of both nets."""
+    import jax
+    import jax.numpy as jnp
+    from rsajax.envs import make
+
+    from rsajax import copilot as cp
+    from rsajax import crppo
+
+    world, params = make(config.env.name)
+    if pilot is None:
+        pilot = crppo.make_pilot(config, world, params)
+    family = cp.world_family(config.env.name)
+    copilot = cp.init_copilot(
+        jax.random.PRNGKey(0),
+        family,
+        world.observation_size,
+        world.action_size,
+        tuple(config.ppo.hidden),
+    )
+    n, mb = config.env.n_envs, config.ppo.minibatch_size
+    obs_n = jnp.zeros((n, world.observation_size), jnp.float32)
+    act_n = jnp.zeros((n, world.action_size), jnp.float32)
+
+    def nets_forward(copilot, obs, action):
+        mean, log_std = cp.policy_dist(copilot, obs, action)
+        return mean, log_std, cp.value(copilot, obs, action)
+
+    def pilot_forward(obs):
+        state = pilot.init(jax.random.PRNGKey(0), n)
+        return pilot.act(pilot.params, state, obs, jax.random.PRNGKey(1))[0]
+
+    def nets_grad(nets, obs, action):
+        def loss(nets):
+            c = copilot.replace(policy=nets["policy"], value=nets["value"])
+            mean, log_std, value = nets_forward(c, obs, action)
+            return jnp.sum(mean) + jnp.sum(log_std) + jnp.sum(value)
+
+        return jax.grad(loss)(nets)
+
+    def flops(fn, *args):
+        return benchlib.cost_flops(jax.jit(fn).lower(*args).compile())
+
+    fwd = flops(nets_forward, copilot, obs_n, act_n)
+    pil = flops(pilot_forward, obs_n)
+    nets = {"policy": copilot.policy, "value": copilot.value}
+    obs_mb = jnp.zeros((mb, world.observation_size), jnp.float32)
+    act_mb = jnp.zeros((mb, world.action_size), jnp.float32)
+    grad = flops(nets_grad, nets, obs_mb, act_mb)
+    if None in (fwd, pil, grad):
+        return {"available": False}
+    rollout = (fwd + pil) / n
+    update = config.ppo.epochs * grad / mb
+    return {
+        "available": True,
+        "nets_forward_per_step": fwd / n,
+        "pilot_per_step": pil / n,
+        "grad_per_sample": grad / mb,
+        "rollout_per_step": rollout,
+        "update_per_step": update,
+        "train_per_step": rollout + update,
+    }
+
+
+def matmul_rate(m: int, k: int, n: int, chain: int, repeats: int) -> dict:
+    """FLOP/s of a float32 [m, k] @ [k, n] matmul, `chain` dependent products in one jit."""
+    import jax
+    import jax.numpy as jnp
+
+    if k != n:
+        raise ValueError("the chained matmul needs a square right factor (k == n)")
+    x = jax.random.normal(jax.random.PRNGKey(0), (m, k), jnp.float32)
+    # orthogonal w keeps the chain's values bounded without an extra elementwise op
+    w, _ = jnp.linalg.qr(jax.random.normal(jax.random.PRNGKey(1), (k, n), jnp.float32))
+
+    def run(x, w):
+        return jax.lax.fori_loop(0, chain, lambda _, y: y @ w, x)
+
+    compiled = jax.jit(run).lower(x, w).compile()
+    benchlib.block(compiled(x, w))
+    median, times = benchlib.median_time(lambda: benchlib.block(compiled(x, w)), repeats)
+    flop = 2.0 * m * k * n * chain
+    return {
+        "shape": [m, k, n],
+        "chain": chain,
+        "median_s": median,
+        "times_s": [round(t, 6) for t in times],
+        "flops_per_s": flop / median,
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default="configs/lunar_default.yaml")
+    ap.add_argument("--n-envs", default="32", help="comma-separated env counts")
+    ap.add_argument("--updates", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--rollout-length", type=int, default=None, help="default: rollout_steps")
+    ap.add_argument("--matmul-chain", type=int, default=200)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    sizes = benchlib.parse_sizes(args.n_envs)
+    m = benchlib.machine()
+    import jax
+
+    m["jax_default_matmul_precision"] = str(jax.config.jax_default_matmul_precision)
+
+    rows = []
+    for n in sizes:
+        preset = bench_train_speed.bench_config(args.config, n, args.set)
+        twin = affine_twin(preset)
+        row = {"n_envs": n, "config": args.config}
+        for name, config in (("preset", preset), ("affine", twin)):
+            train = bench_train_speed.measure(config, args.updates, args.repeats)
+            length = args.rollout_length or config.ppo.rollout_steps
+            rollout = bench_rollout_speed.measure(config, length, args.repeats)
+            row[name] = {
+                "world": config.env.name,
+                "train": train,
+                "rollout": rollout,
+                "hand_flops": hand_flops(config),
+                "xla_flops": xla_flops(config),
+            }
+            chunk = train["flops_per_call_xla"]
+            row[name]["xla_flops"]["whole_chunk_per_step"] = (
+                chunk / train["steps_per_call"] if chunk is not None else None
+            )
+            print(
+                f"  {n} envs {config.env.name}: train {train['steps_per_s']:,.0f} steps/s, "
+                f"rollout {rollout['steps_per_s']:,.0f} steps/s",
+                file=sys.stderr,
+                flush=True,
+            )
+        row["train_fraction_of_ceiling"] = (
+            row["preset"]["train"]["steps_per_s"] / row["affine"]["train"]["steps_per_s"]
+        )
+        row["rollout_fraction_of_ceiling"] = (
+            row["preset"]["rollout"]["steps_per_s"] / row["affine"]["rollout"]["steps_per_s"]
+        )
+        rows.append(row)
+        benchlib.write_json(args.json, "ceiling", m, False, overrides=args.set, rows=rows)
+
+    mb = preset.ppo.minibatch_size
+    hidden = max(preset.ppo.hidden)
+    start = time.perf_counter()
+    matmuls = {
+        "update_layer": matmul_rate(mb, hidden, hidden, args.matmul_chain, args.repeats),
+        "large": matmul_rate(1024, 1024, 1024, max(1, args.matmul_chain // 20), args.repeats),
+    }
+    matmul_s = time.perf_counter() - start
+    for row in rows:
+        for name in ("preset", "affine"):
+            part = row[name]
+            sps = part["train"]["steps_per_s"]
+            flops = part["hand_flops"]["train_per_step"]
+            part["achieved_flops_per_s"] = flops * sps
+            part["fraction_of_matmul_rate"] = {
+                k: flops * sps / v["flops_per_s"] for k, v in matmuls.items()
+            }
+
+    print(f"# Ceiling, medians of {args.repeats}: {benchlib.machine_line(m)}")
+    print(
+        benchlib.table(
+            [
+                "envs",
+                "world",
+                "train steps/s",
+                "rollout steps/s",
+                "train of ceiling",
+                "hand FLOP/step",
+                "XLA FLOP/step",
+                "of layer matmul",
+                "of 1024^3 matmul",
+            ],
+            [
+                (
+                    r["n_envs"],
+                    r[k]["world"],
+                    r[k]["train"]["steps_per_s"],
+                    r[k]["rollout"]["steps_per_s"],
+                    r["train_fraction_of_ceiling"] if k == "preset" else 1.0,
+                    float(r[k]["hand_flops"]["train_per_step"]),
+                    float(r[k]["xla_flops"].get("train_per_step", float("nan"))),
+                    r[k]["fraction_of_matmul_rate"]["update_layer"],
+                    r[k]["fraction_of_matmul_rate"]["large"],
+                )
+                for r in rows
+                for k in ("preset", "affine")
+            ],
+        )
+    )
+    for k, v in matmuls.items():
+        print(f"matmul {k} {v['shape']}: {v['flops_per_s'] / 1e9:.1f} GFLOP/s")
+    benchlib.write_json(
+        args.json,
+        "ceiling",
+        m,
+        overrides=args.set,
+        updates=args.updates,
+        repeats=args.repeats,
+        matmul=matmuls,
+        matmul_bench_s=matmul_s,
+        rows=rows,
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,195 @@
+"""Rollout env steps per second (world + pilot + copilot, no update) against the number of envs.
+
+One rollout step is what the trainer does between updates: the copilot's policy and
+value nets on (normalised obs, pilot action), a Gaussian draw of the residual, the
+world's batched auto-reset step, the reward (with the lunar fuel term), the truncation
+bootstrap value where an episode was cut, the pilot's reset and its next action. The
+step here is written from `rsajax.crppo`'s rollout (which is a closure inside the
+trainer and not importable); tests/test_benchmarks.py checks that it yields the
+trainer's own rollout values.
+
+For each config and env count: one jitted `lax.scan` of `--length` steps (default:
+`--env-steps / n_envs`, clipped), compiled apart, median of `--repeats` calls.
+The pilot and world are the config's (`crppo.make_pilot`), the copilot a fresh one.
+
+    python benchmarks/bench_rollout_speed.py --json rollout.json
+    python benchmarks/bench_rollout_speed.py --configs configs/affine_test.yaml --n-envs 8
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import benchlib
+
+CONFIGS = ("configs/lunar_default.yaml", "configs/drone_noisy.yaml")
+
+
+def make_rollout(config, pilot=None):
+    """(init(key) -> carry, run(carry, key, length) -> (carry, summary)) for a config.
+
+    carry = (copilot, env_state, pilot_state, pilot_action); run is pure and jittable
+    with `length` static. summary is a dict of scalars that depend on every step (so
+    no step is dead code): the sums of reward, value and log-probability."""
+    import jax
+    import jax.numpy as jnp
+    from rsajax.envs import make
+
+    from rsajax import copilot as cp
+    from rsajax import crppo, losses, pilots
+    from rsajax.networks import gaussian_log_prob, gaussian_sample
+
+    world, params = make(config.env.name)
+    family = cp.world_family(config.env.name)
+    if pilot is None:
+        pilot = crppo.make_pilot(config, world, params)
+    n_envs, fuel = config.env.n_envs, config.env.fuel_term
+    hidden = tuple(config.ppo.hidden)
+
+    def init(key):
+        # the trainer's split (crppo.make_trainer's init), so the same key gives the same
+        # first state and the rollout can be checked against the trainer's
+        _, k_cop, k_env, k_pinit, k_pact = jax.random.split(key, 5)
+        copilot = cp.init_copilot(k_cop, family, world.observation_size, world.action_size, hidden)
+        env_state = jax.vmap(world.reset, in_axes=(0, None))(
+            jax.random.split(k_env, n_envs), params
+        )
+        env_state = env_state.replace(info={**env_state.info, "final_obs": env_state.obs})
+        pilot_state = pilot.init(k_pinit, n_envs)
+        pilot_action, pilot_state = pilot.act(pilot.params, pilot_state, env_state.obs, k_pact)
+        return copilot, env_state, pilot_state, pilot_action.astype(jnp.float32)
+
+    def one_step(carry, key):
+        copilot, env_state, pilot_state, pilot_action = carry
+        k_res, k_pilot, k_reset, k_trunc = jax.random.split(key, 4)
+        obs = env_state.obs
+        mean, log_std = cp.policy_dist(copilot, obs, pilot_action)
+        raw = gaussian_sample(k_res, mean, log_std)
+        log_prob = gaussian_log_prob(raw, mean, log_std)
+        value = cp.value(copilot, obs, pilot_action)
+        residual = jnp.clip(raw, -cp.RESIDUAL_LIMIT, cp.RESIDUAL_LIMIT)
+        applied = cp.apply_residual(pilot_action, residual)
+        stepped = crppo.batched_autoreset_step(world, env_state, applied, params)
+        reward = stepped.reward
+        if fuel:
+            reward = reward + crppo.fuel_term(applied, pilot_action)
+        truncated = stepped.info["truncated"]
+
+        def truncation_values(_):
+            final_obs = stepped.info["final_obs"]
+            final_action, _ = pilot.act(pilot.params, pilot_state, final_obs, k_trunc)
+            return cp.value(copilot, final_obs, final_action) * truncated
+
+        trunc_value = jax.lax.cond(
+            jnp.any(truncated > 0.5), truncation_values, lambda _: jnp.zeros_like(value), None
+        )
+        pilot_state = pilots.reset_done(pilot, pilot_state, stepped.done, k_reset)
+        next_action, pilot_state = pilot.act(pilot.params, pilot_state, stepped.obs, k_pilot)
+        out = (
+            jnp.sum(reward),
+            jnp.sum(value + trunc_value),
+            jnp.sum(log_prob),
+            jnp.sum(losses.safe_norm(residual)),
+        )
+        return (copilot, stepped, pilot_state, next_action.astype(jnp.float32)), out
+
+    def run(carry, key, length: int):
+        carry, sums = jax.lax.scan(one_step, carry, jax.random.split(key, length))
+        names = ("reward", "value", "log_prob", "residual_norm")
+        return carry, {k: jnp.sum(v) for k, v in zip(names, sums, strict=True)}
+
+    return init, run
+
+
+def measure(config, length: int, repeats: int, pilot=None) -> dict:
+    import jax
+
+    init, run = make_rollout(config, pilot)
+    carry = jax.jit(init)(jax.random.PRNGKey(config.seed))
+    benchlib.block(carry)
+    start = time.perf_counter()
+    compiled = jax.jit(run, static_argnums=2).lower(carry, jax.random.PRNGKey(1), length).compile()
+    compile_s = time.perf_counter() - start
+    state = {"carry": carry, "key": jax.random.PRNGKey(1)}
+
+    def call():
+        state["key"], k = jax.random.split(state["key"])
+        state["carry"], state["summary"] = compiled(state["carry"], k)
+        benchlib.block(state["summary"])
+
+    call()  # warm-up
+    median, times = benchlib.median_time(call, repeats)
+    n_envs = config.env.n_envs
+    return {
+        "world": config.env.name,
+        "n_envs": n_envs,
+        "scan_length": length,
+        "compile_s": round(compile_s, 3),
+        "times_s": [round(t, 5) for t in times],
+        "median_s": median,
+        "steps_per_s": n_envs * length / median,
+        "flops_per_call_xla": benchlib.cost_flops(compiled),
+    }
+
+
+def load_config(path: str, n_envs: int, overrides=()):
+    from rsajax import config as config_lib
+
+    return config_lib.load(benchlib.config_path(path), list(overrides) + [f"env.n_envs={n_envs}"])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--configs", default=",".join(CONFIGS))
+    ap.add_argument("--n-envs", default="16,256,2048")
+    ap.add_argument("--env-steps", type=int, default=1 << 15, help="env steps per timed call")
+    ap.add_argument("--length", type=int, default=None, help="scan length (overrides)")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    sizes = benchlib.parse_sizes(args.n_envs)
+    m = benchlib.machine()
+    rows = []
+    for path in [c for c in args.configs.split(",") if c]:
+        for n in sizes:
+            config = load_config(path, n, args.set)
+            length = args.length or int(min(1024, max(10, args.env_steps // n)))
+            r = dict(measure(config, length, args.repeats), config=path)
+            rows.append(r)
+            benchlib.write_json(
+                args.json, "rollout_speed", m, False, repeats=args.repeats, rows=rows
+            )
+            print(
+                f"  {path} {n} envs: {r['steps_per_s']:,.0f} steps/s "
+                f"(compile {r['compile_s']:.1f} s)",
+                file=sys.stderr,
+                flush=True,
+            )
+    print(
+        f"# Rollout env steps/s (no update), medians of {args.repeats}: {benchlib.machine_line(m)}"
+    )
+    print(
+        benchlib.table(
+            ["config", "world", "envs", "scan length", "steps/s", "compile s"],
+            [
+                (
+                    r["config"],
+                    r["world"],
+                    r["n_envs"],
+                    r["scan_length"],
+                    r["steps_per_s"],
+                    r["compile_s"],
+                )
+                for r in rows
+            ],
+        )
+    )
+    benchlib.write_json(args.json, "rollout_speed", m, repeats=args.repeats, rows=rows)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

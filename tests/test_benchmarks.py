@@ -1,0 +1,198 @@
+"""The benchmark scripts run at tiny sizes and write the JSON their docs describe.
+
+Each script runs as a subprocess through its CLI (as docs/performance.md runs it), on
+the zero-cost affine world where the script allows one, so the quick tests stay within
+seconds of compiling; the lunar scripts at tiny sizes are `slow`. The persistent
+compilation cache of tests/conftest.py is passed on to the subprocesses.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+BENCH = REPO / "benchmarks"
+sys.path.insert(0, str(BENCH))
+
+TINY_AFFINE = [
+    "env.fuel_term=false",
+    "ppo.rollout_steps=16",
+    "ppo.minibatch_size=32",
+    "ppo.epochs=1",
+    "ppo.hidden=[16, 16]",
+]
+
+
+def run_script(name: str, args: list[str], tmp_path: Path, timeout: float = 600) -> dict:
+    out = tmp_path / f"{name}.json"
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    cache = jax.config.jax_compilation_cache_dir
+    if cache:
+        env["JAX_COMPILATION_CACHE_DIR"] = cache
+        env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "1"
+    done = subprocess.run(
+        [sys.executable, str(BENCH / f"{name}.py"), *args, "--json", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=tmp_path,  # not the repo root: config paths must resolve anyway
+        env=env,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "|---|" in done.stdout, done.stdout  # the printed table
+    payload = json.loads(out.read_text())
+    machine = payload["machine"]
+    for key in ("cpu_model", "cpu_cores", "load_average_start", "jax", "device_kind"):
+        assert machine[key] not in (None, ""), key
+    return payload
+
+
+def positive(x) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
+
+
+def test_world_speed_writes_rows(tmp_path):
+    payload = run_script(
+        "bench_world_speed",
+        ["--worlds", "affine", "--n-envs", "2,8", "--env-steps", "64", "--repeats", "2"],
+        tmp_path,
+    )
+    rows = payload["rows"]
+    assert [(r["world"], r["n_envs"]) for r in rows] == [("affine", 2), ("affine", 8)]
+    assert [r["scan_length"] for r in rows] == [32, 10]  # 64 // n, at least min-length 10
+    for r in rows:
+        assert positive(r["steps_per_s"]) and len(r["times_s"]) == 2
+        assert r["steps_per_s"] == pytest.approx(r["n_envs"] * r["scan_length"] / r["median_s"])
+
+
+def test_world_speed_rejects_unknown_world(tmp_path):
+    done = subprocess.run(
+        [sys.executable, str(BENCH / "bench_world_speed.py"), "--worlds", "moon"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode != 0 and "unknown ['moon']" in done.stderr
+
+
+def test_rollout_speed_writes_rows(tmp_path):
+    args = ["--configs", "configs/affine_test.yaml", "--n-envs", "4", "--length", "8"]
+    args += ["--repeats", "1"] + [x for s in TINY_AFFINE for x in ("--set", s)]
+    payload = run_script("bench_rollout_speed", args, tmp_path)
+    (row,) = payload["rows"]
+    assert row["world"] == "affine" and row["n_envs"] == 4 and row["scan_length"] == 8
+    assert positive(row["steps_per_s"])
+
+
+@pytest.mark.slow
+def test_rollout_matches_the_trainers(tmp_path):
+    """The benchmark's rollout step is the trainer's: from the same key, one rollout of
+    `rollout_steps` steps leaves the worlds and the pilot's action where the trainer's
+    first update leaves them (warm-up off, so both draw residuals)."""
+    import bench_rollout_speed
+
+    from rsajax import config as config_lib
+    from rsajax import crppo
+
+    sets = TINY_AFFINE + ["env.name=affine", "env.n_envs=4", "ppo.warmup_steps=0"]
+    config = config_lib.load(REPO / "configs" / "affine_test.yaml", sets)
+    trainer = crppo.make_trainer(config)
+    key = jax.random.PRNGKey(3)
+    ts, _ = trainer.run_chunk(trainer.init(key), 1)
+    init, run = bench_rollout_speed.make_rollout(config, trainer.pilot)
+    k_roll = jax.random.split(jax.random.split(key, 5)[0])[1]
+    (_, env_state, _, pilot_action), _ = jax.jit(run, static_argnums=2)(
+        init(key), k_roll, config.ppo.rollout_steps
+    )
+    np.testing.assert_array_equal(env_state.obs, ts.env_state.obs)
+    np.testing.assert_array_equal(env_state.info["steps"], ts.env_state.info["steps"])
+    np.testing.assert_array_equal(pilot_action, ts.pilot_action)
+
+
+@pytest.mark.slow
+def test_train_speed_writes_rows(tmp_path):
+    args = ["--config", "configs/affine_test.yaml", "--n-envs", "4,6", "--repeats", "1"]
+    args += [x for s in TINY_AFFINE for x in ("--set", s)]
+    payload = run_script("bench_train_speed", args, tmp_path)
+    rows = payload["rows"]
+    assert [r["n_envs"] for r in rows] == [4, 6]
+    # 6 x 16 = 96 steps: 32 divides it; 4 x 16 = 64 too
+    assert [r["minibatch_size"] for r in rows] == [32, 32]
+    assert [r["n_minibatches"] for r in rows] == [2, 3]
+    for r in rows:
+        assert positive(r["steps_per_s"]) and r["compile_s"] >= 0
+        assert r["steps_per_call"] == r["n_envs"] * 16
+
+
+def test_fit_minibatch():
+    import benchlib
+
+    assert benchlib.fit_minibatch(1024, 256) == 256
+    assert benchlib.fit_minibatch(96, 64) == 48
+    assert benchlib.fit_minibatch(7, 4) == 1
+    assert benchlib.fit_minibatch(100, 256) == 100
+
+
+@pytest.mark.slow
+def test_ceiling_writes_fractions(tmp_path):
+    """On the affine preset the 'preset' and its affine twin are the same computation,
+    so the hand FLOP counts agree and the matmul rates are positive."""
+    args = ["--config", "configs/affine_test.yaml", "--n-envs", "4", "--repeats", "1"]
+    args += ["--matmul-chain", "20"] + [x for s in TINY_AFFINE for x in ("--set", s)]
+    payload = run_script("bench_ceiling", args, tmp_path)
+    (row,) = payload["rows"]
+    assert row["preset"]["hand_flops"] == row["affine"]["hand_flops"]
+    hand = row["preset"]["hand_flops"]
+    # copilot 8 inputs, hidden 16: policy 2*(8*16 + 16*16 + 2*16*2), value 2*(8*16 + 16*16 + 16)
+    assert hand["policy_forward"] == 2 * (8 * 16 + 16 * 16 + 2 * 16 * 2)
+    assert hand["value_forward"] == 2 * (8 * 16 + 16 * 16 + 16)
+    assert hand["pilot_forward"] == 0  # the affine expert has no network
+    assert hand["update_per_step"] == 3 * (hand["policy_forward"] + hand["value_forward"])
+    for m in payload["matmul"].values():
+        assert positive(m["flops_per_s"])
+    assert positive(row["train_fraction_of_ceiling"])
+    xla = row["preset"]["xla_flops"]
+    if xla["available"]:  # XLA counts at least the dense layers' multiply-adds
+        assert xla["train_per_step"] >= 0.9 * hand["train_per_step"]
+
+
+def test_original_pipeline_theirs_only(tmp_path):
+    pytest.importorskip("torch")
+    pytest.importorskip("gymnasium")
+    args = ["--no-ours", "--n-envs", "2", "--rollout-steps", "16", "--repeats", "1"]
+    payload = run_script("bench_original_pipeline", args, tmp_path)
+    theirs = payload["theirs"]
+    assert theirs["backend"] == "torch" and theirs["n_envs"] == 2
+    assert positive(theirs["rollout_steps_per_s"]) and positive(theirs["train_steps_per_s"])
+    assert theirs["train_steps_per_s"] < theirs["rollout_steps_per_s"]
+    assert payload["ours"] == []
+
+
+@pytest.mark.slow
+def test_original_pipeline_with_ours(tmp_path):
+    pytest.importorskip("torch")
+    args = ["--n-envs", "2", "--rollout-steps", "128", "--repeats", "1"]
+    payload = run_script("bench_original_pipeline", args, tmp_path, timeout=1800)
+    (ours,) = payload["ours"]
+    assert positive(ours["train_ratio"]) and positive(ours["rollout_ratio"])
+
+
+def test_plot_writes_png(tmp_path):
+    import bench_plot
+
+    rows = [{"world": "affine", "n_envs": n, "steps_per_s": 10.0 * n} for n in (1, 4, 16)]
+    data = {"benchmark": "world_speed", "machine": {"device_kind": "cpu"}, "rows": rows}
+    src = tmp_path / "world.json"
+    src.write_text(json.dumps(data))
+    out = tmp_path / "perf_world.png"
+    bench_plot.main([str(src), "--out", str(out)])
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
