@@ -27,7 +27,8 @@ the target: :class:`TargetVisibleWorld` appends it to the observation (33 values
 
 Normalised inputs are clipped to +-`input_clip` (10 by default) in training and in the
 pilot alike: a tumbling drone's angular rates reach hundreds of standard deviations, and
-such inputs made Brax's policy updates jump (KL ~5 in one update) in a first CPU run.
+such inputs made Brax's policy updates jump (KL ~5 in one update) in a first CPU run
+without the clip; with it, no update went above 1 and most stayed below 0.05.
 
 Model file (kind ``"expert"``): header ``{"kind": "expert", "world": "lunar"|"drone",
 "env": <registered name>, "input": "pilot_obs"|"reacher_target", "input_clip",
@@ -160,21 +161,25 @@ def load_config(
 ) -> ExpertConfig:
     """The config for `env`: `configs/expert_<env>.yaml` (or `preset`) then `overrides`.
 
-    Unknown keys, wrong types and a preset for another env are `ExpertError`s.
+    A missing preset, unknown keys, wrong types and a preset for another env are
+    `ExpertError`s.
     """
     import yaml
 
     from rsajax.config import ConfigError, _from_dict
 
+    if env not in EXPERT_ENVS:
+        raise ExpertError(f"env: must be one of {', '.join(EXPERT_ENVS)} (got {env!r})")
     path = Path(preset) if preset is not None else REPO_ROOT / "configs" / f"expert_{env}.yaml"
-    data: dict = {}
-    if preset is not None or path.is_file():
-        if not path.is_file():
-            raise ExpertError(f"expert preset {path}: not found")
+    if not path.is_file():  # no silent fall-back to other settings
+        raise ExpertError(f"expert preset {path}: not found (give one with --preset)")
+    try:
         loaded = yaml.safe_load(path.read_text()) or {}
-        if not isinstance(loaded, dict):
-            raise ExpertError(f"expert preset {path}: expected a mapping at the top level")
-        data = dict(loaded)
+    except yaml.YAMLError as error:
+        raise ExpertError(f"expert preset {path}: not valid YAML ({error})") from None
+    if not isinstance(loaded, dict):
+        raise ExpertError(f"expert preset {path}: expected a mapping at the top level")
+    data: dict = dict(loaded)
     if data.get("env", env) != env:
         raise ExpertError(f"expert preset {path} is for env {data['env']!r}, not {env!r}")
     data["env"] = env
@@ -663,8 +668,8 @@ def load_expert(path: str | os.PathLike, world: str | None = None) -> pilots.Pil
     action = tanh(MLP(clip(normalised input))), the `TanhPolicy` of the file.
 
     Lunar Lander and Drone Reacher experts read the world's raw observation [n, 31 | 15]
-    like every pilot. A Lunar Reacher expert reads the 34-value observation of
-    :class:`TargetVisibleWorld` (the world's 31 values, then the normalised target).
+    like every pilot. A Lunar Reacher expert reads the 33-value observation of
+    :class:`TargetVisibleWorld` (the world's 31 values, then the normalised target [2]).
     With `world` ("lunar" / "drone"), an expert of the other family is an `ExpertError`.
     """
     header, params = _read_expert(path)
@@ -676,7 +681,7 @@ def load_expert(path: str | os.PathLike, world: str | None = None) -> pilots.Pil
     hidden = tuple(params["params"][n]["kernel"].shape[1] for n in ("fc1", "fc2"))
     action_size = int(params["params"]["linear"]["kernel"].shape[1])
     module = TanhPolicy(action_size, hidden=hidden)
-    obs_size = pilots.WORLD_SIZES[family][0] + (3 if env == "lunar_reacher" else 0)
+    obs_size = pilots.WORLD_SIZES[family][0] + (2 if env == "lunar_reacher" else 0)
     n_read = 8 if env == "lunar_reacher" else pilots.WORLD_SIZES[family][2]
     mean, scale = pilots.obs_normalisation(family)
     pilot_params = {
@@ -704,13 +709,14 @@ def load_expert(path: str | os.PathLike, world: str | None = None) -> pilots.Pil
 
 class TargetVisibleWorld:
     """Lunar Reacher whose observation also shows the target, for flying its expert:
-    obs [34] = the world's 31 values, then the target centre as `reacher_input` normalises
-    it [2], then 0. Same reset/step/params as the wrapped world otherwise."""
+    obs [33] = the world's 31 values, then the target centre as `reacher_input` normalises
+    it [2]. Same reset/step/params as the wrapped world otherwise (`step` hands the world
+    its own 31 values)."""
 
     def __init__(self, world: Any):
         self.world = world
         self.name = f"{world.name}+target"
-        self.observation_size = world.observation_size + 3
+        self.observation_size = world.observation_size + 2
         self.action_size = world.action_size
 
     def default_params(self):
@@ -718,11 +724,9 @@ class TargetVisibleWorld:
 
     def _show(self, state, params):
         target = reacher_input(state, params)[..., 8:]
-        extra = jnp.concatenate([target, jnp.zeros(target.shape[:-1] + (1,))], -1)
-        obs = jnp.concatenate([state.obs, extra], -1)
         info = dict(state.info)
-        info["final_obs"] = jnp.concatenate([state.info["final_obs"], extra], -1)
-        return state.replace(obs=obs, info=info)
+        info["final_obs"] = jnp.concatenate([state.info["final_obs"], target], -1)
+        return state.replace(obs=jnp.concatenate([state.obs, target], -1), info=info)
 
     def _hide(self, state):
         info = dict(state.info)

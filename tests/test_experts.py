@@ -25,10 +25,10 @@ REPO = Path(__file__).resolve().parents[1]
 SHIPPED = REPO / "models" / "experts"
 
 
-def brax_policy(env: str, hidden=(16, 16), seed=0, spread=3.0):
+def brax_policy(env: str, hidden=(16, 16), seed=0, spread=3.0, value_hidden=(8,)):
     """Randomly initialised Brax PPO networks of `env`'s expert shape: (networks, params)."""
 
-    config = experts.load_config(env, overrides={"hidden": hidden, "value_hidden": [8]})
+    config = experts.load_config(env, overrides={"hidden": hidden, "value_hidden": value_hidden})
     env_obj = experts.make_training_env(env)
     nets = experts.brax_networks_factory(config)(env_obj.observation_size, env_obj.action_size)
     key_policy, key_value = jax.random.split(jax.random.PRNGKey(seed))
@@ -38,10 +38,15 @@ def brax_policy(env: str, hidden=(16, 16), seed=0, spread=3.0):
     return nets, (None, policy, nets.value_network.init(key_value)), config
 
 
-def write_expert(path, env="lunar_lander", hidden=(16, 16), seed=0, spread=3.0):
-    nets, params, config = brax_policy(env, hidden, seed, spread)
+def write_expert(path, env="lunar_lander", hidden=(16, 16), seed=0, spread=3.0, **brax):
+    """An expert file from random Brax params; `value_hidden=` sizes the value net, and
+    `with_brax=True` stores Brax's trees as training does."""
+    value_hidden = brax.get("value_hidden", (8,))
+    nets, params, config = brax_policy(env, hidden, seed, spread, value_hidden)
     tanh = experts.brax_to_tanh_params(params[1], 4 if env.startswith("drone") else 2)
     record = {"steps": 123, "seconds": 1.0, "history": [{"step": 123}]}
+    if brax.get("with_brax"):
+        record["brax_params"] = params
     experts.save_expert(path, config, tanh, record, "test")
     return nets, params
 
@@ -136,7 +141,7 @@ def test_reacher_expert_reads_the_target(tmp_path):
     target = jnp.array([5.0, 11.0, 25.0 / 30.0])
     shown = experts.TargetVisibleWorld(_StubWorld(target))
     state = shown.reset(jax.random.PRNGKey(3), params)
-    assert state.obs.shape == (34,) and state.info["final_obs"].shape == (34,)
+    assert state.obs.shape == (33,) and state.info["final_obs"].shape == (33,)
     w2, h2 = params.world_width / 2, params.world_height / 2
     position = np.array([(5.0 - w2) / w2, (11.0 - (3.3 + params.leg_down)) / h2])
     mean, std = lunar.OBS_MEAN[:2], np.maximum(lunar.OBS_STD[:2], 0.01)
@@ -149,16 +154,20 @@ def test_reacher_expert_reads_the_target(tmp_path):
     moved = obs.at[:, 31].add(1.0)  # another target, another action
     other, _ = pilot.act(pilot.params, None, moved, None)
     assert not np.allclose(action, other)
-    with pytest.raises(ValueError, match=r"\[n_envs, 34\] \(TargetVisibleWorld"):
+    with pytest.raises(ValueError, match=r"\[n_envs, 33\] \(TargetVisibleWorld"):
         pilot.act(pilot.params, None, obs[:, :31], None)
 
 
-def test_model_file_header_and_size(tmp_path):
-    write_expert(tmp_path / "e.npz", hidden=(256, 256))
+@pytest.mark.parametrize("env", ["lunar_lander", "drone_reacher"])
+def test_model_file_header_and_size(tmp_path, env):
+    # the presets' sizes, with Brax's trees as a training run writes them
+    write_expert(tmp_path / "e.npz", env, (256, 256), value_hidden=(256, 256), with_brax=True)
     header, trees = checkpoint_io.load_model(tmp_path / "e.npz", "expert")
-    assert header["env"] == "lunar_lander" and header["layout"]["policy"]["in_size"] == 9
+    in_size = 9 if env == "lunar_lander" else 15
+    assert header["env"] == env and header["layout"]["policy"]["in_size"] == in_size
     assert header["training"]["command"] == "test" and header["training"]["steps"] == 123
     assert header["input_clip"] == 10.0
+    assert set(trees) == {"policy", "brax_policy", "brax_value"}
     assert set(trees["policy"]["params"]) == {"fc1", "fc2", "linear"}
     assert (tmp_path / "e.npz").stat().st_size < 1_000_000
 
@@ -224,6 +233,12 @@ def test_config_errors(tmp_path):
         experts.load_config("lunar_lander", preset)
     with pytest.raises(experts.ExpertError, match="not found"):
         experts.load_config("lunar_lander", tmp_path / "absent.yaml")
+    preset.write_text("env: [lunar\n")
+    with pytest.raises(experts.ExpertError, match="not valid YAML"):
+        experts.load_config("lunar_lander", preset)
+    preset.write_text("- 1\n")
+    with pytest.raises(experts.ExpertError, match="mapping"):
+        experts.load_config("lunar_lander", preset)
     for env in experts.EXPERT_ENVS:  # the shipped presets are valid
         assert experts.load_config(env).env == env
 
