@@ -268,6 +268,25 @@ def test_device_put_replicated_shim():
     np.testing.assert_allclose(total, np.full(n, 5.0))
 
 
+def test_brax_replication_runs_on_the_shim(monkeypatch):
+    """Brax's own replicate / un-replicate / check helpers with the shim in jax's place, as
+    on a jax without the function."""
+    import warnings
+
+    from brax.training import pmap as brax_pmap
+    from brax.training.agents.ppo.train import _unpmap
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        monkeypatch.setattr(jax, "device_put_replicated", experts.device_put_replicated)
+    tree = {"w": jnp.arange(6.0).reshape(2, 3), "step": jnp.float32(7.0)}
+    replicated = brax_pmap.bcast_local_devices(tree, 1)
+    brax_pmap.assert_is_replicated(replicated)
+    back = _unpmap(replicated)
+    np.testing.assert_array_equal(back["w"], tree["w"])
+    np.testing.assert_array_equal(back["step"], tree["step"])
+
+
 @pytest.mark.slow
 def test_tiny_training_run_writes_a_loadable_expert(tmp_path):
     """Brax's PPO end to end on the drone world at a tiny budget, then resumed from its
