@@ -34,6 +34,8 @@ the +x side, as the observation's index 6). Positions here are centres of mass.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -345,22 +347,6 @@ def _world_manifold(m, com, angle, local_center):
     return normal, points, seps
 
 
-def _position_manifold(m, j, com, angle, local_center):
-    """b2PositionSolverManifold for point j: (normal, point, separation)."""
-    c, s, origin = body_frame(com, angle, local_center)
-    pt = m["points"][j]
-    a_clip = origin + _rot(c, s, pt)
-    a_sep = _dot(a_clip - m["local_point"], m["local_normal"]) - TOTAL_RADIUS
-    b_normal = _rot(c, s, m["local_normal"])
-    b_plane = origin + _rot(c, s, m["local_point"])
-    b_sep = _dot(pt - b_plane, b_normal) - TOTAL_RADIUS
-    fb = m["face_b"]
-    normal = jnp.where(fb, -b_normal, m["local_normal"])
-    point = jnp.where(fb, pt, a_clip)
-    sep = jnp.where(fb, b_sep, a_sep)
-    return normal, point, sep
-
-
 # ----------------------------------------------------------------------------- shapes
 
 
@@ -474,27 +460,6 @@ def _contact_constraints(bodies, m, inv_m, inv_i, friction):
     )
 
 
-def _solve_contact_position(com, ang, m, mb, ib, baumgarte):
-    """One position pass over one leg's contact slots; returns com, ang, min separation."""
-    min_sep = jnp.zeros((), F32)
-    lc = jnp.zeros((2,), F32)
-    for slot in range(N_SLOTS):
-        ms = jax.tree.map(lambda x, slot=slot: x[slot], m)
-        for j in range(2):
-            active = j < ms["count"]
-            normal, point, sep = _position_manifold(ms, j, com, ang, lc)
-            rb = point - com
-            min_sep = jnp.where(active, jnp.minimum(min_sep, sep), min_sep)
-            c = jnp.clip(baumgarte * (sep + LINEAR_SLOP), -MAX_LINEAR_CORRECTION, 0.0)
-            rnb = _cross(rb, normal)
-            k = mb + ib * rnb * rnb
-            impulse = jnp.where(active, _safe_div(-c, k), 0.0)
-            p = impulse * normal
-            com = com + mb * p
-            ang = ang + ib * _cross(rb, p)
-    return com, ang, min_sep
-
-
 # ----------------------------------------------------------------------------- joints
 
 
@@ -540,37 +505,6 @@ def _joint_mass(ra, rb, ma, ia, mb, ib):
 def _solve22(k11, k12, k22, b):
     det = _safe_div(1.0, k11 * k22 - k12 * k12)
     return _v(det * (k22 * b[..., 0] - k12 * b[..., 1]), det * (k11 * b[..., 1] - k12 * b[..., 0]))
-
-
-def _solve_joint_position(j, ca, aa, cb, ab, state, motor_mass, params, ma, ia, mb, ib):
-    """One revolute joint's position pass: limit, then point. Returns okay flag too."""
-    _, lower, upper, _ = _joint_frames(params)
-    angle = ab - aa - joint_reference_angles(params)[j]
-    c_low = angle - lower[j]
-    c_up = angle - upper[j]
-    c = jnp.where(
-        state == LIMIT_LOWER,
-        jnp.clip(c_low + ANGULAR_SLOP, -MAX_ANGULAR_CORRECTION, 0.0),
-        jnp.clip(c_up - ANGULAR_SLOP, 0.0, MAX_ANGULAR_CORRECTION),
-    )
-    ang_err = jnp.where(state == LIMIT_LOWER, -c_low, jnp.where(state == LIMIT_UPPER, c_up, 0.0))
-    limit_imp = jnp.where(state != LIMIT_INACTIVE, -motor_mass * c, 0.0)
-    aa = aa - ia * limit_imp
-    ab = ab + ib * limit_imp
-    ra, rb = _joint_arms(aa, ab, params)
-    ra, rb = ra, rb[j]
-    cvec = cb + rb - ca - ra
-    pos_err = jnp.sqrt(_dot(cvec, cvec))
-    k11 = ma + mb + ia * ra[1] ** 2 + ib * rb[1] ** 2
-    k12 = -ia * ra[0] * ra[1] - ib * rb[0] * rb[1]
-    k22 = ma + mb + ia * ra[0] ** 2 + ib * rb[0] ** 2
-    imp = -_solve22(k11, k12, k22, cvec)
-    ca = ca - ma * imp
-    aa = aa - ia * _cross(ra, imp)
-    cb = cb + mb * imp
-    ab = ab + ib * _cross(rb, imp)
-    okay = (pos_err <= LINEAR_SLOP) & (ang_err <= ANGULAR_SLOP)
-    return ca, aa, cb, ab, okay
 
 
 # ----------------------------------------------------------------------------- sweeps
@@ -648,7 +582,7 @@ def _joint_consts(jc, j):
     )
 
 
-def _s_joint_velocity(va, wa, vb, wb, impulse, motor, c, ma, ia, mb, ib, max_motor, block):
+def _s_joint_velocity(va, wa, vb, wb, impulse, motor, c, ma, ia, mb, ib, max_motor, *, block):
     """One revolute joint on scalars: motor, then limit (3x3 with the point) or point.
 
     va, vb (x, y); wa, wb []; impulse (x, y, z) (point x, y and limit); motor [].
@@ -777,6 +711,28 @@ def _s_contact_velocity(v, w, c, ni, ti, mb, ib, friction):
     return v, w, (n0, n1), tuple(new_ti)
 
 
+def _segment(i, fn, *args):
+    """fn(*args), as its own XLA computation on CPU.
+
+    A sweep is a long chain of dependent scalar updates. XLA's CPU fusion gives every
+    carried output its own loop fusion and recomputes the shared chain inside each
+    (about 11k fused ops per sweep for about 1k distinct ones, so the sweeps were
+    compute-bound on recomputation). A conditional on the (unbatched, always true) loop
+    counter is a boundary fusion cannot cross, so each constraint's results are
+    materialised once: 11.4k -> 6.4k fused ops per sweep, 1.9x the env steps/s of the
+    whole step at 1024 envs (4.6k -> 8.8k, both measured side by side under the same
+    load). On GPU a conditional costs a device-to-host sync and XLA's GPU fusion weighs
+    duplication itself, so there fn is inlined."""
+    if jax.default_backend() != "cpu":
+        return fn(*args)
+    shapes = jax.eval_shape(fn, *args)
+
+    def skip(_):
+        return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+
+    return jax.lax.cond(i >= 0, lambda a: fn(*a), skip, args)
+
+
 def _pairs(a):
     """[2, N_SLOTS, 2] array -> nested tuples of scalars [leg][slot] (pt0, pt1)."""
     return tuple(
@@ -802,19 +758,20 @@ def _velocity_sweeps(vel, w, impulse, motor_impulse, jc, max_motor, n_joint_only
     jimp = tuple((impulse[j, 0], impulse[j, 1], impulse[j, 2]) for j in range(2))
     motor = (motor_impulse[0], motor_impulse[1])
 
-    def joint_sweep(bodies, jimp, motor):
+    def joint_sweep(i, bodies, jimp, motor):
         va, wa, vb0, wb0, vb1, wb1 = bodies
         legs_v, legs_w = [vb0, vb1], [wb0, wb1]
         jimp, motor = list(jimp), list(motor)
         for j in (1, 0):  # Box2D's island order: the joint of leg 1 first
-            va, wa, legs_v[j], legs_w[j], jimp[j], motor[j] = _s_joint_velocity(
+            va, wa, legs_v[j], legs_w[j], jimp[j], motor[j] = _segment(
+                i, functools.partial(_s_joint_velocity, block=block),
                 va, wa, legs_v[j], legs_w[j], jimp[j], motor[j], joints[j],
-                ma, ia, mb, ib, max_motor, block,
+                ma, ia, mb, ib, max_motor,
             )  # fmt: skip
         return (va, wa, legs_v[0], legs_w[0], legs_v[1], legs_w[1]), tuple(jimp), tuple(motor)
 
-    def joints_only(_, carry):
-        return joint_sweep(*carry)
+    def joints_only(i, carry):
+        return joint_sweep(i, *carry)
 
     carry = _loop(n_joint_only, joints_only, (bodies, jimp, motor), unroll)
     ni = ti = None
@@ -824,17 +781,18 @@ def _velocity_sweeps(vel, w, impulse, motor_impulse, jc, max_motor, n_joint_only
         ni0 = _pairs(ni_arr)
         ti0 = _pairs(ti_arr)
 
-        def full_sweep(_, carry):
+        def full_sweep(i, carry):
             (bodies, jimp, motor), ni, ti = carry
-            bodies, jimp, motor = joint_sweep(bodies, jimp, motor)
+            bodies, jimp, motor = joint_sweep(i, bodies, jimp, motor)
             bodies = list(bodies)
             ni, ti = [list(x) for x in ni], [list(x) for x in ti]
             for leg in range(2):
                 v, wl = bodies[2 + 2 * leg], bodies[3 + 2 * leg]
                 for slot in range(N_SLOTS):
-                    v, wl, ni[leg][slot], ti[leg][slot] = _s_contact_velocity(
-                        v, wl, mans[leg][slot], ni[leg][slot], ti[leg][slot], mb, ib, friction
-                    )
+                    v, wl, ni[leg][slot], ti[leg][slot] = _segment(
+                        i, _s_contact_velocity,
+                        v, wl, mans[leg][slot], ni[leg][slot], ti[leg][slot], mb, ib, friction,
+                    )  # fmt: skip
                 bodies[2 + 2 * leg], bodies[3 + 2 * leg] = v, wl
             ni = tuple(tuple(x) for x in ni)
             ti = tuple(tuple(x) for x in ti)
@@ -849,6 +807,153 @@ def _velocity_sweeps(vel, w, impulse, motor_impulse, jc, max_motor, n_joint_only
     impulse = jnp.asarray([list(x) for x in jimp], F32)
     motor_impulse = jnp.stack(list(motor))
     return vel, w, impulse, motor_impulse, ni, ti
+
+
+# Position iterations on scalars, for the same reason as the velocity sweeps.
+
+
+def _s_rot(c, s, v):
+    return (c * v[0] - s * v[1], s * v[0] + c * v[1])
+
+
+def _position_consts(m, leg, slot):
+    """Scalars of one (leg, slot) manifold for the position solver (leg None: m has
+    no leg axis)."""
+    pick = m if leg is None else jax.tree.map(lambda x: x[leg], m)
+    g = jax.tree.map(lambda x: x[slot], pick)
+    return dict(
+        count=g["count"],
+        face_b=g["face_b"],
+        local_normal=(g["local_normal"][0], g["local_normal"][1]),
+        local_point=(g["local_point"][0], g["local_point"][1]),
+        points=((g["points"][0][0], g["points"][0][1]), (g["points"][1][0], g["points"][1][1])),
+    )
+
+
+def _s_contact_position(com, ang, c, mb, ib, baumgarte, min_sep):
+    """One position pass over one leg manifold (b2PositionSolverManifold, static A).
+
+    com (x, y), ang []; c: `_position_consts`; min_sep [] running minimum. The leg's
+    centre of mass is its origin. Returns com, ang, min_sep."""
+    ln, lp, fb = c["local_normal"], c["local_point"], c["face_b"]
+    for j in range(2):
+        active = j < c["count"]
+        cs, sn = jnp.cos(ang), jnp.sin(ang)
+        pt = c["points"][j]
+        r = _s_rot(cs, sn, pt)
+        a_clip = (com[0] + r[0], com[1] + r[1])
+        a_sep = _s_dot((a_clip[0] - lp[0], a_clip[1] - lp[1]), ln) - TOTAL_RADIUS
+        b_normal = _s_rot(cs, sn, ln)
+        rp = _s_rot(cs, sn, lp)
+        b_plane = (com[0] + rp[0], com[1] + rp[1])
+        b_sep = _s_dot((pt[0] - b_plane[0], pt[1] - b_plane[1]), b_normal) - TOTAL_RADIUS
+        normal = _s_where(fb, (-b_normal[0], -b_normal[1]), ln)
+        point = _s_where(fb, pt, a_clip)
+        sep = jnp.where(fb, b_sep, a_sep)
+        rb = (point[0] - com[0], point[1] - com[1])
+        min_sep = jnp.where(active, jnp.minimum(min_sep, sep), min_sep)
+        corr = jnp.clip(baumgarte * (sep + LINEAR_SLOP), -MAX_LINEAR_CORRECTION, 0.0)
+        rnb = _s_cross(rb, normal)
+        k = mb + ib * rnb * rnb
+        impulse = jnp.where(active, _safe_div(-corr, k), 0.0)
+        p = (impulse * normal[0], impulse * normal[1])
+        com = _s_axpy(com, mb, p)
+        ang = ang + ib * _s_cross(rb, p)
+    return com, ang, min_sep
+
+
+def _joint_position_consts(params, limit_state, motor_mass):
+    """Per joint: reference angle, limits, leg anchor, limit state, motor mass."""
+    anchor_b, lower, upper, _ = _joint_frames(params)
+    ref = joint_reference_angles(params)
+    lc = _hull_local_center(params)
+    return dict(
+        hull_arm=(-lc[0], -lc[1]),
+        joints=[
+            dict(
+                ref=ref[j],
+                lower=lower[j],
+                upper=upper[j],
+                anchor=(anchor_b[j, 0], anchor_b[j, 1]),
+                state=limit_state[j],
+                motor_mass=motor_mass[j],
+            )
+            for j in range(2)
+        ],
+    )
+
+
+def _s_joint_position(ca, aa, cb, ab, c, hull_arm, ma, ia, mb, ib):
+    """One revolute joint's position pass on scalars: limit, then point.
+
+    ca, cb (x, y) centres of hull and leg, aa, ab [] angles; c: one joint of
+    `_joint_position_consts`. Returns ca, aa, cb, ab, okay []."""
+    state = c["state"]
+    angle = ab - aa - c["ref"]
+    c_low = angle - c["lower"]
+    c_up = angle - c["upper"]
+    corr = jnp.where(
+        state == LIMIT_LOWER,
+        jnp.clip(c_low + ANGULAR_SLOP, -MAX_ANGULAR_CORRECTION, 0.0),
+        jnp.clip(c_up - ANGULAR_SLOP, 0.0, MAX_ANGULAR_CORRECTION),
+    )
+    ang_err = jnp.where(state == LIMIT_LOWER, -c_low, jnp.where(state == LIMIT_UPPER, c_up, 0.0))
+    limit_imp = jnp.where(state != LIMIT_INACTIVE, -c["motor_mass"] * corr, 0.0)
+    aa = aa - ia * limit_imp
+    ab = ab + ib * limit_imp
+    ra = _s_rot(jnp.cos(aa), jnp.sin(aa), hull_arm)
+    rb = _s_rot(jnp.cos(ab), jnp.sin(ab), c["anchor"])
+    cvec = (cb[0] + rb[0] - ca[0] - ra[0], cb[1] + rb[1] - ca[1] - ra[1])
+    pos_err = jnp.sqrt(_s_dot(cvec, cvec))
+    k11 = ma + mb + ia * ra[1] ** 2 + ib * rb[1] ** 2
+    k12 = -ia * ra[0] * ra[1] - ib * rb[0] * rb[1]
+    k22 = ma + mb + ia * ra[0] ** 2 + ib * rb[0] ** 2
+    x, y = _s_solve22(k11, k12, k22, cvec)
+    imp = (-x, -y)
+    ca = _s_axpy(ca, -ma, imp)
+    aa = aa - ia * _s_cross(ra, imp)
+    cb = _s_axpy(cb, mb, imp)
+    ab = ab + ib * _s_cross(rb, imp)
+    okay = (pos_err <= LINEAR_SLOP) & (ang_err <= ANGULAR_SLOP)
+    return ca, aa, cb, ab, okay
+
+
+def _position_iterations(com, ang, jp, mans, ma, ia, mb, ib, n):
+    """Box2D's position iterations with its early exit: contacts (if `mans`, per leg a
+    list of `_position_consts`), then the joints (leg 1's first), until contacts are
+    within 3 slops and joints within their slops, at most n passes.
+
+    com [3, 2], ang [3]. Returns com, ang, solved []."""
+    bodies = tuple(((com[b, 0], com[b, 1]), ang[b]) for b in range(3))
+
+    def one_pass(_, carry):
+        bodies, done = carry
+        new = list(bodies)
+        min_sep = jnp.zeros((), F32)
+        if mans is not None:
+            for leg in range(2):
+                c, a = new[1 + leg]
+                for man in mans[leg]:
+                    c, a, min_sep = _s_contact_position(c, a, man, mb, ib, BAUMGARTE, min_sep)
+                new[1 + leg] = (c, a)
+        okay = min_sep >= -3.0 * LINEAR_SLOP
+        for j in (1, 0):
+            (ca, aa), (cb, ab) = new[0], new[1 + j]
+            ca, aa, cb, ab, ok = _s_joint_position(
+                ca, aa, cb, ab, jp["joints"][j], jp["hull_arm"], ma, ia, mb, ib
+            )
+            new[0], new[1 + j] = (ca, aa), (cb, ab)
+            okay = okay & ok
+        kept = tuple(
+            (_s_where(done, old[0], nw[0]), jnp.where(done, old[1], nw[1]))
+            for old, nw in zip(bodies, new, strict=True)
+        )
+        return kept, done | okay
+
+    bodies, solved = _loop_until_done(n, one_pass, (bodies, jnp.zeros((), bool)))
+    com = jnp.asarray([list(b[0]) for b in bodies], F32)
+    ang = jnp.stack([b[1] for b in bodies])
+    return com, ang, solved
 
 
 # ----------------------------------------------------------------------------- the step
@@ -903,16 +1008,8 @@ def _step_in_air(bodies, mem, params, vel_iters, pos_iters, unroll):
     )
     vel, w, com, ang = _integrate(bodies, vel, w, dt)
 
-    def pos_iter(_, carry):
-        com, ang, done = carry
-        new_com, new_ang, joints_ok = _joints_position(
-            com, ang, new_state, motor_mass, params, ma, ia, mb, ib
-        )
-        com = jnp.where(done, com, new_com)
-        ang = jnp.where(done, ang, new_ang)
-        return com, ang, done | joints_ok
-
-    com, ang, solved = _loop_until_done(pos_iters, pos_iter, (com, ang, jnp.zeros((), bool)))
+    jp = _joint_position_consts(params, new_state, motor_mass)
+    com, ang, solved = _position_iterations(com, ang, jp, None, ma, ia, mb, ib, pos_iters)
     vel, w, sleep_time, asleep = _sleep(vel, w, mem.sleep_time, solved, dt)
     new_mem = mem.replace(
         joint_impulse=impulse,
@@ -974,20 +1071,6 @@ def _integrate(bodies, vel, w, dt):
     rot = dt * w
     w = jnp.where(rot * rot > MAX_ROTATION**2, w * (MAX_ROTATION / jnp.abs(rot)), w)
     return vel, w, bodies.com + dt * vel, bodies.angle + dt * w
-
-
-def _joints_position(com, ang, limit_state, motor_mass, params, ma, ia, mb, ib):
-    """One position pass over both joints (leg 1's first, Box2D's island order)."""
-    joints_ok = jnp.ones((), bool)
-    for j in (1, 0):
-        ca, aa, cb, ab, ok = _solve_joint_position(
-            j, com[0], ang[0], com[1 + j], ang[1 + j], limit_state[j], motor_mass[j],
-            params, ma, ia, mb, ib,
-        )  # fmt: skip
-        com = com.at[0].set(ca).at[1 + j].set(cb)
-        ang = ang.at[0].set(aa).at[1 + j].set(ab)
-        joints_ok = joints_ok & ok
-    return com, ang, joints_ok
 
 
 def _sleep(vel, w, sleep_time, position_solved, dt):
@@ -1079,27 +1162,9 @@ def step(
     vel, w, com, ang = _integrate(bodies, vel, w, dt)
 
     # 5. position constraints, with Box2D's early exit
-    def pos_iter(_, carry):
-        com, ang, done = carry
-        new_com, new_ang = com, ang
-        c_l, a_l, s_l = jax.vmap(_solve_contact_position, in_axes=(0, 0, 0, None, None, None))(
-            com[1:], ang[1:], m, mb, ib, BAUMGARTE
-        )
-        new_com = new_com.at[1:].set(c_l)
-        new_ang = new_ang.at[1:].set(a_l)
-        min_sep = jnp.min(s_l)
-        contacts_ok = min_sep >= -3.0 * LINEAR_SLOP
-        new_com, new_ang, joints_ok = _joints_position(
-            new_com, new_ang, new_state, motor_mass, params, ma, ia, mb, ib
-        )
-        com = jnp.where(done, com, new_com)
-        ang = jnp.where(done, ang, new_ang)
-        done = done | (contacts_ok & joints_ok)
-        return com, ang, done
-
-    com, ang, position_solved = _loop_until_done(
-        pos_iters, pos_iter, (com, ang, jnp.zeros((), bool))
-    )
+    jp = _joint_position_consts(params, new_state, motor_mass)
+    mans = [[_position_consts(m, leg, slot) for slot in range(N_SLOTS)] for leg in range(2)]
+    com, ang, position_solved = _position_iterations(com, ang, jp, mans, ma, ia, mb, ib, pos_iters)
 
     # 6. sleep
     vel, w, sleep_time, falls_asleep = _sleep(vel, w, mem.sleep_time, position_solved, dt)
@@ -1215,14 +1280,19 @@ def _leg_time_of_impact(start, end, terrain, params, inv_m, inv_i, friction, vel
         need = need & jnp.any(has_points)
 
         # TOI position correction (Box2D: up to 20 passes, stop at -1.5 slop)
+        toi_mans = [_position_consts(m, None, slot) for slot in range(N_SLOTS)]
+
         def push_out(_, carry):
             cc, aa, ok = carry
-            nc, na, ms = _solve_contact_position(cc, aa, m, mb, ib, TOI_BAUMGARTE)
-            return jnp.where(ok, cc, nc), jnp.where(ok, aa, na), ok | (ms >= -1.5 * LINEAR_SLOP)
+            nc, na, ms = cc, aa, jnp.zeros((), F32)
+            for man in toi_mans:
+                nc, na, ms = _s_contact_position(nc, na, man, mb, ib, TOI_BAUMGARTE, ms)
+            return _s_where(ok, cc, nc), jnp.where(ok, aa, na), ok | (ms >= -1.5 * LINEAR_SLOP)
 
         cc, aa, _ = _loop(
-            params.toi_position_iterations, push_out, (c, a, jnp.zeros((), bool)), False
+            params.toi_position_iterations, push_out, ((c[0], c[1]), a, jnp.zeros((), bool)), False
         )
+        cc = jnp.stack(cc)
         # velocity solve of the leg's contacts alone, no warm start
         tmp = Bodies(
             com=jnp.stack([cc, cc, cc]),

@@ -15,7 +15,7 @@ is replaced (os.replace), so a crash mid-save leaves the previous one in force.
 `restore` refuses (CheckpointError, nothing deleted or rewritten) a checkpoint whose
 leaves do not match their recorded digest (corrupt), whose structure differs from the
 state the current config builds, or whose config differs from the current one in
-anything but the keys a resumed run may change (total_steps, log.*).
+anything but the keys a resumed run may change (total_steps, log.*, n_devices).
 """
 
 from __future__ import annotations
@@ -49,8 +49,10 @@ __all__ = [
 LATEST = "LATEST"
 PREFIX = "update_"
 FORMAT_VERSION = 1
-# keys a resumed run may change without changing what is being trained
-RESUMABLE_KEYS = ("total_steps", "log")
+# keys a resumed run may change without changing what is being trained (n_devices only
+# changes the order of float32 sums across devices; checkpoints saved before the key
+# existed lack it)
+RESUMABLE_KEYS = ("total_steps", "log", "n_devices")
 
 
 class CheckpointError(RuntimeError):

@@ -188,6 +188,16 @@ def _edit_meta(run_dir: Path, edit) -> None:
     path.write_text(json.dumps(meta))
 
 
+def test_checkpoint_saved_before_n_devices_existed_still_resumes(finished_run, tmp_path):
+    """Checkpoints written before the `n_devices` key was added lack it in their saved
+    config; the device count only changes the order of float32 sums, so such a run (or
+    one moved to another device count) resumes instead of being refused."""
+    run_dir = copy_run(finished_run, tmp_path)
+    _edit_meta(run_dir, lambda m: m["config"].pop("n_devices"))
+    argv = ["--run-dir", str(run_dir), "--resume", *sets("total_steps=256")]
+    assert train.main(argv) == 0
+
+
 def test_checkpoint_of_another_code_version_is_refused(finished_run, tmp_path, capsys):
     """Another code version: a state with one leaf more / of another shape, or a newer
     checkpoint format. The message names the difference and both commits."""
