@@ -13,7 +13,10 @@ In one run, on one device:
 3. the measured rate of a float32 matmul shaped like the update's layers
    ([minibatch, hidden] @ [hidden, hidden]) and of a large one ([1024]^3), each a
    chain of `--matmul-chain` products in one jitted loop so dispatch does not count;
-   achieved fraction = FLOPs per step * steps/s / matmul rate.
+   achieved fraction = FLOPs per step * steps/s / matmul rate (the median call's, and
+   the fastest call's, which is what the hardware does when a shared CPU lets it).
+   XLA's count for the whole chunk is recorded too, but it counts a scan's body once
+   (measured: ~2,400 FLOPs per env step where the loop-free pieces give ~1 M).
 
 The twin's copilot reads 8 inputs (affine obs 7 - goal 1 + action 2) where the lander's
 reads 32 (31 - 1 + 2), and its pilot has no network where the preset's may: the hand
@@ -180,6 +183,8 @@ def matmul_rate(m: int, k: int, n: int, chain: int, repeats: int) -> dict:
         "median_s": median,
         "times_s": [round(t, 6) for t in times],
         "flops_per_s": flop / median,
+        # the fastest call: what the hardware does when the shared CPU lets it
+        "flops_per_s_best": flop / min(times),
     }
 
 
@@ -252,6 +257,9 @@ def main(argv=None) -> int:
             part["fraction_of_matmul_rate"] = {
                 k: flops * sps / v["flops_per_s"] for k, v in matmuls.items()
             }
+            part["fraction_of_best_matmul_rate"] = {
+                k: flops * sps / v["flops_per_s_best"] for k, v in matmuls.items()
+            }
 
     print(f"# Ceiling, medians of {args.repeats}: {benchlib.machine_line(m)}")
     print(
@@ -285,7 +293,10 @@ def main(argv=None) -> int:
         )
     )
     for k, v in matmuls.items():
-        print(f"matmul {k} {v['shape']}: {v['flops_per_s'] / 1e9:.1f} GFLOP/s")
+        print(
+            f"matmul {k} {v['shape']}: {v['flops_per_s'] / 1e9:.1f} GFLOP/s median, "
+            f"{v['flops_per_s_best'] / 1e9:.1f} best"
+        )
     benchlib.write_json(
         args.json,
         "ceiling",
