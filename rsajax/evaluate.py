@@ -571,10 +571,14 @@ def load_pilot(
     path = _model_file(
         Path(model) if model is not None else release_dir / _RELEASE_EXPERT[family], "expert"
     )
+    from rsajax import experts
+
     loader = pilots.release_lunar_expert if family == "lunar" else pilots.release_drone_expert
+    if experts.is_expert_file(path):  # this project's own expert (python -m rsajax.experts)
+        loader = partial(experts.load_expert, world=family)
     try:
         base = loader(path)
-    except (CheckpointError, OSError) as error:
+    except (CheckpointError, experts.ExpertError, OSError) as error:
         raise _load_error(path, error) from error
     if kind == "laggy":
         base = pilots.laggy(base, p_repeat=p_repeat)

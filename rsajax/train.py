@@ -7,7 +7,9 @@ The driver runs jitted chunks of `log.updates_per_chunk` updates (rsajax.crppo) 
 between chunks, prints a progress line, appends one JSON line per update to
 `metrics.jsonl`, writes TensorBoard events (`tb/`) and, every
 `log.checkpoint_every_chunks` chunks and at the end, a checkpoint (rsajax.checkpoint).
-The run folder also holds `config.yaml`, the resolved config.
+The run folder also holds `config.yaml`, the resolved config, and, once the run has
+finished, `copilot.npz`: the trained copilot as one small model file (rsajax.export)
+that `rsajax.evaluate --copilot RUN`, `rsajax.play` and `rsajax.study` read.
 
 - `--resume` continues from the last good checkpoint; the key lives in the train state,
   so the result equals the run that never stopped. Metric lines written after that
@@ -251,6 +253,11 @@ def run(
             writer.close()
         if previous_handler is not None:
             signal.signal(signal.SIGINT, previous_handler)
+    if exit_code == 0 and int(state.update) >= trainer.n_updates:
+        # the finished run's copilot as one small model file for evaluate/play/study
+        from rsajax.export import COPILOT_FILE, write_copilot
+
+        write_copilot(run_dir / COPILOT_FILE, config, state, replace=True)
     if exit_code == 0 and seconds_timed > 0:
         print(
             f"done: {int(state.env_steps):,d} steps; {steps_timed / seconds_timed:,.0f} steps/s "

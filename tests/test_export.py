@@ -1,0 +1,69 @@
+"""Exporting a trained copilot (rsajax.export, and train.run's RUN/copilot.npz)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+from tiny_affine import TINY_AFFINE
+
+from rsajax import config as config_lib
+from rsajax import evaluate, export, train
+from rsajax.checkpoint_io import load_model
+
+PRESET = str(Path(__file__).resolve().parents[1] / "configs" / "affine_test.yaml")
+
+
+def tiny(*extra):
+    return config_lib.load(PRESET, list(TINY_AFFINE) + ["log.progress=false", *extra])
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("export") / "run"
+    state, code = train.run(tiny("total_steps=128"), run_dir)
+    assert code == 0
+    return run_dir, state
+
+
+def test_finished_run_writes_its_copilot(finished):
+    run_dir, state = finished
+    header, trees = load_model(run_dir / export.COPILOT_FILE, "copilot")
+    assert header["env_steps"] == int(state.env_steps)
+    assert header["update"] == int(state.update)
+    assert header["config"]["env"]["name"] == "affine"
+    assert header["lambda"] == pytest.approx(float(jax.nn.softplus(state.lambda_param)))
+    for got, want in zip(
+        jax.tree.leaves(trees["policy"]), jax.tree.leaves(state.copilot.policy), strict=True
+    ):
+        np.testing.assert_array_equal(got, np.asarray(want))
+
+
+def test_exported_copilot_acts_as_the_trained_one(finished, tmp_path):
+    """Exported from the checkpoint (as for a run copied back from a GPU machine) and
+    loaded the way evaluate loads a run folder: same residual mean as the train state's
+    own copilot on the same inputs."""
+    from rsajax import copilot as cp
+
+    run_dir, state = finished
+    out = export.export_run(run_dir, tmp_path / "c.npz")
+    loaded = evaluate.load_copilot_source(out, "affine")
+    obs = jax.random.normal(jax.random.PRNGKey(1), (5, state.env_state.obs.shape[-1]))
+    pilot_action = jax.random.uniform(jax.random.PRNGKey(2), (5, 2), minval=-1, maxval=1)
+    want = cp.policy_dist(state.copilot, obs, pilot_action)
+    got = cp.policy_dist(loaded.params, obs, pilot_action)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_export_refuses_to_overwrite_and_names_missing_runs(finished, tmp_path, capsys):
+    run_dir, _ = finished
+    assert export.main([str(run_dir), "--out", str(run_dir / export.COPILOT_FILE)]) == 2
+    assert "already exists" in capsys.readouterr().err
+    assert export.main([str(tmp_path / "nope")]) == 2
+    assert "no such run folder" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert export.main([str(tmp_path / "empty")]) == 2
+    assert "holds no complete checkpoint" in capsys.readouterr().err
