@@ -155,10 +155,20 @@ def _stateless_init(key: jax.Array, n_envs: int) -> jax.Array:
 
 
 def gaussian_pilot(
-    net_params: Any, world: str, name: str = "gaussian", deterministic: bool = False
+    net_params: Any,
+    world: str,
+    name: str = "gaussian",
+    deterministic: bool = False,
+    clip: bool = True,
 ) -> Pilot:
     """A ``GaussianPolicy`` pilot (BC pilot, PPO drone expert): action =
-    clip(mean + std * eps, -1, 1), or clip(mean) when ``deterministic``."""
+    mean + std * eps, or the mean when ``deterministic``; clipped to [-1, 1] when ``clip``.
+
+    The reference clips its BC pilots' actions but hands its PPO drone expert's raw
+    sample on (the copilot sees it, only the applied sum is clipped), so the drone expert
+    is built with ``clip=False``; 92% of its action components lie outside [-1, 1], and
+    clipping them first moved the released copilot's Table II rows by 0.1 to 0.36
+    (docs/results.md)."""
     in_size, action_size, hidden = _net_sizes(net_params, "fc_mean", name)
     mean, scale = _obs_input(world, in_size, name)
     module = GaussianPolicy(action_size, hidden=hidden)
@@ -168,7 +178,9 @@ def gaussian_pilot(
         x = _normalised(params, obs, world, name)
         mu, log_std = module.apply(params["net"], x)
         action = mu if deterministic else gaussian_sample(key, mu, log_std)
-        return jnp.clip(action, -1.0, 1.0).astype(jnp.float32), state
+        if clip:
+            action = jnp.clip(action, -1.0, 1.0)
+        return action.astype(jnp.float32), state
 
     return Pilot(params, _stateless_init, act, name, action_size)
 
@@ -189,11 +201,12 @@ def tanh_pilot(net_params: Any, world: str = "lunar", name: str = "td3_expert") 
 
 def expert(world: str, net_params: Any) -> Pilot:
     """The paper's expert for ``world``: the deterministic TD3 tanh policy (lunar,
-    ``TanhPolicy`` params) or the PPO Gaussian policy, sampled and clipped (drone)."""
+    ``TanhPolicy`` params) or the PPO Gaussian policy, sampled and not clipped (drone,
+    as the reference hands it to the copilot; the world and `apply_residual` clip)."""
     if world == "lunar":
         return tanh_pilot(net_params, "lunar", "lunar_expert")
     if world == "drone":
-        return gaussian_pilot(net_params, "drone", "drone_expert")
+        return gaussian_pilot(net_params, "drone", "drone_expert", clip=False)
     raise ValueError(f"unknown world {world!r}; experts exist for lunar and drone")
 
 

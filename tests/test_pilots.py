@@ -438,11 +438,13 @@ def test_release_drone_expert_equals_numpy_forward():
     log_std = np.clip(
         h @ raw["base.dist.fc_logstd.weight"].T + raw["base.dist.fc_logstd.bias"], -20, 2
     )
-    # The pilot's sample with a known key equals clip(mean + std * eps) with jax's eps.
+    # The pilot's sample with a known key equals mean + std * eps with jax's eps, not
+    # clipped: the reference hands the expert's raw sample to the copilot.
     key = jax.random.key(9)
     a, _ = pilot.act(pilot.params, pilot.init(jax.random.key(0), 16), obs, key)
     eps = np.asarray(jax.random.normal(key, (16, 4)))
-    np.testing.assert_allclose(a, np.clip(mean + np.exp(log_std) * eps, -1, 1), atol=1e-4)
+    np.testing.assert_allclose(a, mean + np.exp(log_std) * eps, atol=1e-4)
+    assert np.any(np.abs(np.asarray(a)) > 1)
 
 
 @needs_release
