@@ -78,6 +78,10 @@ class PilotConfig:
     """Noisy pilot: probability of a uniform random action instead of the expert's."""
     p_switch: float = 0.001
     """Imitation pilot: per-step probability of switching to another BC model."""
+    bc_models: tuple[str, ...] = ()
+    """Imitation pilot: the BC models (person names as in the release, e.g. "bc0") the
+    surrogate is built from; empty: all of them. Training on some people and scoring
+    on the others (`rsajax.evaluate --pilot-models-include`) tests unseen pilots."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -224,7 +224,11 @@ def make_pilot(config: TrainConfig, world, world_params):
             if pc.source != "release":
                 raise ConfigError("pilot.kind: imitation needs pilot.source=release (BC models)")
             folder = _resolve_release(pc.release_dir) / f"behavioral_cloning_agents_{family}"
-            return pilots.imitation(pilots.release_bc_stack(folder), p_switch=pc.p_switch)
+            try:
+                stack = pilots.release_bc_stack(folder, names=pc.bc_models or None)
+            except ValueError as error:
+                raise ConfigError(f"pilot.bc_models: {error}") from error
+            return pilots.imitation(stack, p_switch=pc.p_switch)
         if pc.source == "release":
             root = _resolve_release(pc.release_dir)
             agent = "lunar_lander_agent" if family == "lunar" else "drone_reacher_agent"

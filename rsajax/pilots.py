@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import importlib
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -369,12 +369,20 @@ def _natural_key(name: str) -> tuple:
     return (name.rstrip("0123456789"), int(digits) if digits else -1, name)
 
 
-def release_bc_stack(folder: str | os.PathLike, world: str | None = None) -> Any:
-    """Load every BC model of ``folder`` (see :func:`bc_model_files`) and stack them for
-    :func:`imitation`: a ``{"params": ...}`` tree with a leading model axis."""
+def release_bc_stack(
+    folder: str | os.PathLike, world: str | None = None, names: Sequence[str] | None = None
+) -> Any:
+    """Load the BC models of ``folder`` (see :func:`bc_model_files`; all of them, or the
+    people in ``names``) and stack them for :func:`imitation`: a ``{"params": ...}``
+    tree with a leading model axis. An unknown name is a ValueError naming it."""
     from rsajax.interop.rsa import CheckpointError, load_bc_pilot
 
     files = bc_model_files(folder)
+    if names:
+        unknown = sorted(set(names) - set(files))
+        if unknown:
+            raise ValueError(f"{folder}: no BC model {', '.join(unknown)} (has {', '.join(files)})")
+        files = {k: v for k, v in files.items() if k in set(names)}
     trees = [load_bc_pilot(path, world=world) for path in files.values()]
     sizes = {t["params"]["fc1"]["kernel"].shape[0] for t in trees}
     if len(sizes) != 1:

@@ -460,3 +460,39 @@ def test_release_bc_stack_as_imitation_pilot(world):
     assert actions.shape == (5, 64, 2 if world == "lunar" else 4)
     assert np.all(np.abs(np.asarray(actions)) <= 1)
     assert set(np.unique(np.asarray(states["model"]))) <= set(range(k))
+
+
+@needs_release
+def test_release_bc_stack_of_chosen_people_holds_only_them():
+    """Training on some people (pilot.bc_models) and scoring on the others: the stack
+    holds exactly the chosen models, in the folder's order, and an unknown name is an
+    error naming it."""
+    folder = RELEASE / "behavioral_cloning_agents_lunar"
+    everyone = pilots.release_bc_stack(folder)
+    some = pilots.release_bc_stack(folder, names=["bc4", "bc1"])
+    names = list(pilots.bc_model_files(folder))
+    picked = [names.index("bc1"), names.index("bc4")]
+    np.testing.assert_array_equal(
+        some["params"]["fc1"]["kernel"], everyone["params"]["fc1"]["kernel"][np.array(picked)]
+    )
+    with pytest.raises(ValueError, match="no BC model bc9"):
+        pilots.release_bc_stack(folder, names=["bc1", "bc9"])
+
+
+@needs_release
+def test_training_with_an_unknown_bc_model_is_a_config_error():
+    from rsajax import config as config_lib
+    from rsajax import crppo
+
+    config = config_lib.load(
+        None,
+        [
+            "env.name=lunar_lander_general",
+            "pilot.kind=imitation",
+            f"pilot.release_dir={RELEASE}",
+            "pilot.bc_models=[bc0, nobody]",
+        ],
+    )
+    assert config.pilot.bc_models == ("bc0", "nobody")
+    with pytest.raises(config_lib.ConfigError, match="pilot.bc_models: .*no BC model nobody"):
+        crppo.make_trainer(config)
