@@ -58,8 +58,8 @@ def _kernel_macs(tree) -> int:
     return total
 
 
-def hand_flops(config, pilot=None) -> dict:
-    """Dense-layer FLOPs per env step of training, from the layer sizes."""
+def _networks(config, pilot=None):
+    """(world, pilot, a freshly initialised copilot, family) of a training config."""
     import jax
     from rsajax.envs import make
 
@@ -77,6 +77,14 @@ def hand_flops(config, pilot=None) -> dict:
         world.action_size,
         tuple(config.ppo.hidden),
     )
+    return world, pilot, copilot, family
+
+
+def hand_flops(config, pilot=None) -> dict:
+    """Dense-layer FLOPs per env step of training, from the layer sizes."""
+    from rsajax import copilot as cp
+
+    world, pilot, copilot, family = _networks(config, pilot)
     policy_fwd = 2 * _kernel_macs(copilot.policy)
     value_fwd = 2 * _kernel_macs(copilot.value)
     pilot_fwd = 2 * _kernel_macs(pilot.params)
@@ -99,22 +107,10 @@ def xla_flops(config, pilot=None) -> dict:
     a batch of n_envs, and one minibatch's forward+backward of both nets."""
     import jax
     import jax.numpy as jnp
-    from rsajax.envs import make
 
     from rsajax import copilot as cp
-    from rsajax import crppo
 
-    world, params = make(config.env.name)
-    if pilot is None:
-        pilot = crppo.make_pilot(config, world, params)
-    family = cp.world_family(config.env.name)
-    copilot = cp.init_copilot(
-        jax.random.PRNGKey(0),
-        family,
-        world.observation_size,
-        world.action_size,
-        tuple(config.ppo.hidden),
-    )
+    world, pilot, copilot, family = _networks(config, pilot)
     n, mb = config.env.n_envs, config.ppo.minibatch_size
     obs_n = jnp.zeros((n, world.observation_size), jnp.float32)
     act_n = jnp.zeros((n, world.action_size), jnp.float32)
