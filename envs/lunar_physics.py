@@ -139,10 +139,6 @@ def _cross(a, b):
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
-def _cross_sv(s, v):  # s x v for scalar s
-    return _v(-s * v[..., 1], s * v[..., 0])
-
-
 def _rot(c, s, v):  # rotate v by the angle whose cos/sin are c, s
     return _v(c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1])
 
@@ -369,10 +365,6 @@ def mass_props(params):
     return inv_m[jnp.array([0, 1, 1])], inv_i[jnp.array([0, 1, 1])]
 
 
-def _leg_local_centers():
-    return jnp.zeros((2, 2), F32)
-
-
 def _hull_local_center(params):
     return jnp.asarray(params.hull_local_center, F32)
 
@@ -502,11 +494,6 @@ def _joint_mass(ra, rb, ma, ia, mb, ib):
     return k11, k12, k13, k22, k23, k33
 
 
-def _solve22(k11, k12, k22, b):
-    det = _safe_div(1.0, k11 * k22 - k12 * k12)
-    return _v(det * (k22 * b[..., 0] - k12 * b[..., 1]), det * (k11 * b[..., 1] - k12 * b[..., 0]))
-
-
 # ----------------------------------------------------------------------------- sweeps
 # The velocity sweeps run 180 times a step, so they are written on scalars: every
 # quantity is its own 0-d array (a vector is an (x, y) tuple) and nothing is indexed,
@@ -523,10 +510,6 @@ def _s_dot(a, b):
 
 def _s_cross(a, b):
     return a[0] * b[1] - a[1] * b[0]
-
-
-def _s_cross_sv(s, v):
-    return (-s * v[1], s * v[0])
 
 
 def _s_axpy(v, a, p):  # v + a * p
