@@ -99,7 +99,12 @@ class PPOConfig:
     gae_lambda: float = 0.95
     """GAE lambda."""
     clip: float = 0.2
-    """PPO ratio clip; the value loss is clipped by the same amount."""
+    """PPO ratio clip; the value loss is clipped by the same amount (see clip_value_loss)."""
+    clip_value_loss: bool = True
+    """Clip the value loss by `clip` around the rollout's values (paper: yes). The clip
+    lets a value move by at most `clip` per rollout, which the paper's 3052 rollouts
+    absorb but a GPU-sized run of ~100-200 big rollouts cannot (returns are ~100 in
+    size), so the GPU presets turn it off."""
     ent_coef: float = 0.01
     """Entropy bonus coefficient inside L_PPO."""
     vf_coef: float = 0.5

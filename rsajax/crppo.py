@@ -537,7 +537,10 @@ def _build_trainer(config: TrainConfig, pilot) -> Trainer:
             log_prob, mb["log_prob"], mb["advantage"], ppo.clip
         )
         values = cp.value(copilot, mb["obs"], mb["pilot_action"])
-        value_loss = losses.clipped_value_loss(values, mb["value"], mb["target"], ppo.clip)
+        if ppo.clip_value_loss:
+            value_loss = losses.clipped_value_loss(values, mb["value"], mb["target"], ppo.clip)
+        else:
+            value_loss = losses.value_loss(values, mb["target"])
         entropy = jnp.mean(gaussian_entropy(log_std))
         penalty = losses.residual_penalty(gaussian_sample(key, mean, log_std), ppo.huber_delta)
         l_ppo = losses.ppo_loss(surrogate, value_loss, entropy, ppo.vf_coef, ppo.ent_coef)

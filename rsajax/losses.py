@@ -24,6 +24,7 @@ __all__ = [
     "normalize_advantages",
     "ppo_surrogate_loss",
     "clipped_value_loss",
+    "value_loss",
     "safe_norm",
     "smooth_l1",
     "residual_penalty",
@@ -110,6 +111,11 @@ def clipped_value_loss(
     """0.5 * mean(max((v - R)^2, (v_old + clip(v - v_old, -c, c) - R)^2)); inputs [B]."""
     clipped = old_values + jnp.clip(values - old_values, -clip, clip)
     return 0.5 * jnp.mean(jnp.maximum(jnp.square(values - targets), jnp.square(clipped - targets)))
+
+
+def value_loss(values: jax.Array, targets: jax.Array) -> jax.Array:
+    """0.5 * mean((v - R)^2), the unclipped value loss; inputs [B]."""
+    return 0.5 * jnp.mean(jnp.square(values - targets))
 
 
 def safe_norm(x: jax.Array) -> jax.Array:

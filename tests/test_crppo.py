@@ -64,6 +64,30 @@ def test_warmup_lambda_freeze_and_direction():
     assert not _same(state.copilot.value, value0)
 
 
+def _value_step(clip_value_loss: bool):
+    """Largest |change| of a fresh copilot's value on random inputs after one warm-up
+    update; lr large so the value wants to move far."""
+    config = tiny(f"ppo.clip_value_loss={str(clip_value_loss).lower()}", "ppo.lr=0.05")
+    trainer = crppo.make_trainer(config)
+    state = trainer.init(jax.random.PRNGKey(3))
+    new, _ = trainer.run_chunk(state, 1)
+    obs = jax.random.normal(jax.random.PRNGKey(4), (64, 7))
+    pilot_action = jax.random.uniform(jax.random.PRNGKey(5), (64, 2), minval=-1, maxval=1)
+
+    def value(copilot):
+        return cp.value(copilot, obs, pilot_action)
+
+    return np.max(np.abs(np.asarray(value(new.copilot) - value(state.copilot))))
+
+
+def test_value_clip_flag_is_honoured():
+    # ppo.clip_value_loss=false must change training: the value of an untrained copilot
+    # (~0) facing returns of tens moves further without the clip (measured 1.69 vs 1.48;
+    # Adam's steps within one update overshoot the clip's per-rollout bound of 0.2)
+    clipped, unclipped = _value_step(True), _value_step(False)
+    assert unclipped > clipped
+
+
 def test_vmap_over_seeds_runs_and_differs():
     train = crppo.make_train(tiny("total_steps=64"))
     keys = jax.random.split(jax.random.PRNGKey(1), 2)

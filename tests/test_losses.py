@@ -80,6 +80,19 @@ def test_clipped_value_loss():
     assert float(loss) == pytest.approx(1.1525, rel=1e-5)
 
 
+def test_unclipped_value_loss():
+    # the same two samples as above without the clip: 0.5 * mean(1, 1.9^2) = 1.1525, and
+    # a case the clip would change: v=3, v_old=1, R=5 -> unclipped 4 (clipped 3.8^2)
+    assert float(
+        losses.value_loss(jnp.asarray([3.0, 1.1]), jnp.asarray([2.0, 3.0]))
+    ) == pytest.approx(1.1525, rel=1e-5)
+    v, old, target = jnp.asarray([3.0]), jnp.asarray([1.0]), jnp.asarray([5.0])
+    assert float(losses.value_loss(v, target)) == pytest.approx(2.0, rel=1e-6)
+    assert float(losses.clipped_value_loss(v, old, target, 0.2)) == pytest.approx(
+        0.5 * 3.8**2, rel=1e-6
+    )
+
+
 def test_smooth_l1_matches_torch_definition():
     # torch.nn.functional.smooth_l1_loss(x, 0, beta=1): 0.5x^2 below 1, |x| - 0.5 above
     x = jnp.asarray([0.5, -0.5, 2.0, -3.0, 1.0])
