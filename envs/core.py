@@ -41,7 +41,16 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-__all__ = ["State", "World", "autoreset_step", "brax_env", "first_info", "OUTCOME_KEYS"]
+__all__ = [
+    "State",
+    "World",
+    "autoreset_step",
+    "brax_env",
+    "first_info",
+    "OUTCOME_KEYS",
+    "time_limit",
+    "with_elapsed_steps",
+]
 
 OUTCOME_KEYS = ("success", "crash", "timeout")
 
@@ -90,6 +99,27 @@ def first_info(rng: jax.Array, obs: jax.Array, steps: jax.Array | int = 0, **ext
     }
     info.update(extra)
     return info
+
+
+def time_limit(params: Any) -> int:
+    """The agent steps after which an episode is truncated (`max_steps` or `time_limit`
+    of the world's params)."""
+    for name in ("max_steps", "time_limit"):
+        if hasattr(params, name):
+            return int(getattr(params, name))
+    raise ValueError(f"{type(params).__name__} has no max_steps or time_limit field")
+
+
+def with_elapsed_steps(state: State, steps: jax.Array) -> State:
+    """`state` as if `steps` ([] int32) agent steps of its episode had already passed, so
+    the episode is truncated that many steps sooner; nothing else changes. Used to spread
+    the time limits of envs that all start together (crppo's env.stagger_start). The
+    worlds count steps in `info["steps"]`, the lunar one also in its pipeline state."""
+    steps = jnp.asarray(steps, jnp.int32)
+    state = state.replace(info={**state.info, "steps": steps})
+    if hasattr(state.pipeline_state, "steps"):
+        state = state.replace(pipeline_state=state.pipeline_state.replace(steps=steps))
+    return state
 
 
 def autoreset_step(world: World, state: State, action: jax.Array, params: Any) -> State:

@@ -55,6 +55,12 @@ class EnvConfig:
     """Registered world name (`rsajax.envs.names()`); the goal-agnostic variant, R_general."""
     n_envs: int = 32
     """Parallel environments per rollout (paper: 32 lunar, 64 drone)."""
+    stagger_start: bool = False
+    """Start each env's first episode a uniformly drawn number of steps into its time
+    limit (0 to limit-1), so the envs' episodes are out of phase. Envs that all start
+    together end and restart together; with short rollouts (GPU presets: 32 steps of
+    16384 envs) every update then sees one phase of the episode only. The paper's
+    rollouts (1024 steps) span whole episodes and need no stagger."""
     fuel_term: bool = True
     """Add the lunar fuel term min(0, 0.3*(m_applied-m_pilot) + 0.03*(s_applied-s_pilot))
     to the copilot's reward (lunar worlds only)."""

@@ -41,7 +41,7 @@ from jax.sharding import PartitionSpec as P
 from rsajax import copilot as cp
 from rsajax import losses, pilots
 from rsajax.config import LogConfig, TrainConfig, derived
-from rsajax.envs import OUTCOME_KEYS
+from rsajax.envs import OUTCOME_KEYS, core
 from rsajax.envs import make as make_world
 from rsajax.networks import gaussian_entropy, gaussian_log_prob, gaussian_sample
 
@@ -407,6 +407,10 @@ def _build_trainer(config: TrainConfig, pilot) -> Trainer:
         key, k_cop, k_env, k_pilot_init, k_pilot_act = jax.random.split(key, 5)
         copilot = cp.init_copilot(k_cop, family, obs_size, act_size, tuple(ppo.hidden))
         env_state = v_reset(jax.random.split(k_env, n_envs), world_params)
+        if env_cfg.stagger_start:
+            key, k_stagger = jax.random.split(key)
+            elapsed = jax.random.randint(k_stagger, (n_envs,), 0, core.time_limit(world_params))
+            env_state = jax.vmap(core.with_elapsed_steps)(env_state, elapsed)
         # autoreset_step adds the finished episode's last obs; give the carry that leaf too
         env_state = env_state.replace(info={**env_state.info, "final_obs": env_state.obs})
         pilot_state = pilot.init(k_pilot_init, n_envs)

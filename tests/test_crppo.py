@@ -239,3 +239,32 @@ def test_scripted_lunar_expert_lands_in_gymnasium():
                 break
         landed += int(terminated and reward == 100)
     assert landed >= 4
+
+
+def test_stagger_start_spreads_the_first_time_limits():
+    # default: every env starts its episode at step 0
+    plain = crppo.make_trainer(tiny()).init(jax.random.PRNGKey(0))
+    assert np.all(np.asarray(plain.env_state.info["steps"]) == 0)
+    staggered = crppo.make_trainer(tiny("env.stagger_start=true", "env.n_envs=64")).init(
+        jax.random.PRNGKey(0)
+    )
+    steps = np.asarray(staggered.env_state.info["steps"])
+    assert steps.dtype == np.int32 and steps.min() >= 0 and steps.max() < 200  # affine limit
+    assert len(np.unique(steps)) > 40  # 64 draws from 200 values
+
+
+@pytest.mark.parametrize("world_name", ["lunar_lander_general", "drone_stabilizer", "affine"])
+def test_elapsed_steps_truncate_that_much_sooner(world_name):
+    from rsajax.envs import core, make
+
+    world, params = make(world_name)
+    limit = core.time_limit(params)
+    state = core.with_elapsed_steps(world.reset(jax.random.PRNGKey(1), params), limit - 3)
+    step = jax.jit(lambda s: world.step(s, jnp.zeros(world.action_size), params))
+    flags = []
+    for _ in range(3):
+        state = step(state)
+        flags.append((float(state.info["truncated"]), float(state.info["terminated"])))
+    # a zero action survives 3 steps from a fresh start in every world; the third hits
+    # the limit and is a truncation, not a termination
+    assert flags == [(0.0, 0.0), (0.0, 0.0), (1.0, 0.0)]
