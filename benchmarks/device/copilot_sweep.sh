@@ -2,7 +2,8 @@
 # carrying .whl/gpu and .gpu): trains lunar copilots with GPU-sized updates that keep
 # many gradient steps per env step, and tars each run folder into $OUT for evaluation
 # elsewhere (python -m rsajax.evaluate --matrix --copilot-run ROW=RUN ...).
-#   bash benchmarks/device/copilot_sweep.sh
+#   bash benchmarks/device/copilot_sweep.sh lockstep   # first sweep: envs in lock-step
+#   bash benchmarks/device/copilot_sweep.sh stagger    # env.stagger_start=true
 set -o pipefail
 source benchmarks/device/setup.sh 2>&1 | tee "$OUT/setup.log"
 nvidia-smi --query-gpu=name,memory.total --format=csv | tee -a "$OUT/setup.log"
@@ -17,6 +18,10 @@ train() {  # name seconds preset overrides...
     echo "$name rc=$? wall=$((SECONDS - t0))s" | tee -a "$OUT/summary.txt"
     tar czf "$OUT/$name.tgz" -C /tmp "$name"
 }
+FITS() { [ $((SECONDS + $1)) -lt 580 ]; }  # start a run only if it ends inside the call
+WIDE=(--set env.n_envs=16384 --set ppo.rollout_steps=32 --set ppo.minibatch_size=4096)
+case "${1:-stagger}" in
+lockstep)
 # 16384 x 32 per update, minibatch 4096: 512 gradient steps per 524k env steps
 train noisy_a 160 lunar_noisy --set env.n_envs=16384 --set ppo.rollout_steps=32 \
     --set ppo.minibatch_size=4096 --set lagrange.lr=4e-3
@@ -25,4 +30,13 @@ train imitation_a 160 lunar_imitation --set env.n_envs=16384 --set ppo.rollout_s
 # 8192 x 32, minibatch 2048: twice the gradient steps per env step
 train noisy_c 215 lunar_noisy --set env.n_envs=8192 --set ppo.rollout_steps=32 \
     --set ppo.minibatch_size=2048 --set lagrange.lr=2e-3
+;;
+stagger)
+    COMMON+=(--set env.stagger_start=true)
+    train lunar_noisy 190 lunar_noisy "${WIDE[@]}" --set lagrange.lr=4e-3
+    train drone_imitation 120 drone_imitation "${WIDE[@]}" --set lagrange.lr=4e-3
+    train lunar_imitation 190 lunar_imitation "${WIDE[@]}" --set lagrange.lr=1.2e-2
+    FITS 120 && train drone_noisy 120 drone_noisy "${WIDE[@]}" --set lagrange.lr=4e-3
+    ;;
+esac
 ls -la "$OUT"
