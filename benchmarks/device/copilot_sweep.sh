@@ -18,7 +18,8 @@ train() {  # name seconds preset overrides...
     echo "$name rc=$? wall=$((SECONDS - t0))s" | tee -a "$OUT/summary.txt"
     tar czf "$OUT/$name.tgz" -C /tmp "$name"
 }
-FITS() { [ $((SECONDS + $1)) -lt 580 ]; }  # start a run only if it ends inside the call
+END=${END:-580}  # seconds into the call by which every run must have ended
+FITS() { [ $((SECONDS + $1)) -lt "$END" ]; }  # start a run only if it ends in time
 WIDE=(--set env.n_envs=16384 --set ppo.rollout_steps=32 --set ppo.minibatch_size=4096)
 case "${1:-stagger}" in
 lockstep)
@@ -35,7 +36,7 @@ stagger)
     COMMON+=(--set env.stagger_start=true)
     train lunar_noisy 190 lunar_noisy "${WIDE[@]}" --set lagrange.lr=4e-3
     train drone_imitation 120 drone_imitation "${WIDE[@]}" --set lagrange.lr=4e-3
-    train lunar_imitation 190 lunar_imitation "${WIDE[@]}" --set lagrange.lr=1.2e-2
+    FITS 190 && train lunar_imitation 190 lunar_imitation "${WIDE[@]}" --set lagrange.lr=1.2e-2
     FITS 120 && train drone_noisy 120 drone_noisy "${WIDE[@]}" --set lagrange.lr=4e-3
     ;;
 esac
