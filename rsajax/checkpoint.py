@@ -208,6 +208,16 @@ def _write_folder(tmp: Path, state, config, update: int, env_steps: int, extra) 
     (tmp / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
 
 
+def _with_defaults(saved: dict) -> dict:
+    """The saved config with the fields added to TrainConfig since it was written set to
+    their defaults (a default keeps the old behaviour, so such a checkpoint still
+    resumes); a config this code cannot read is compared as it stands."""
+    try:
+        return config_lib.to_dict(config_lib.from_dict(saved))
+    except config_lib.ConfigError:
+        return saved
+
+
 def _config_differences(saved: dict, current: dict, prefix: str = "") -> list[str]:
     diffs = []
     for key in sorted(set(saved) | set(current)):
@@ -249,7 +259,7 @@ def restore(path: str | Path, template: Any, config: config_lib.TrainConfig) -> 
     Returns (state, meta)."""
     path = Path(path).resolve()
     meta = read_meta(path)
-    diffs = _config_differences(meta.get("config", {}), config_lib.to_dict(config))
+    diffs = _config_differences(_with_defaults(meta.get("config", {})), config_lib.to_dict(config))
     if diffs:
         raise CheckpointError(
             f"checkpoint {path} was trained with another config (only total_steps and log.* "

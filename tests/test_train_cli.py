@@ -93,6 +93,21 @@ def test_resume_refuses_other_config_and_corruption(tmp_path):
     assert main_code(["--run-dir", str(tmp_path / "r"), "--resume", *sets("total_steps=128")]) == 4
 
 
+def test_resume_reads_a_checkpoint_older_than_a_config_field(tmp_path):
+    # a checkpoint written before a field existed resumes when the field has its default
+    config = tiny("total_steps=64")
+    train.run(config, tmp_path / "r")
+    meta_path = ckpt.latest(tmp_path / "r" / "checkpoints") / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    assert meta["config"]["env"].pop("stagger_start") is False
+    meta_path.write_text(json.dumps(meta))
+    state, code = train.run(tiny("total_steps=128"), tmp_path / "r", resume=True)
+    assert code == 0 and int(state.update) == 2
+    # but not when the new field is set to something else than its default
+    with pytest.raises(ckpt.CheckpointError, match="env.stagger_start"):
+        train.run(tiny("total_steps=192", "env.stagger_start=true"), tmp_path / "r", resume=True)
+
+
 def sets(*extra):
     out = []
     for item in TINY + list(extra):
