@@ -5,7 +5,10 @@
 #   bash benchmarks/device/copilot_sweep.sh lockstep   # first sweep: envs in lock-step
 #   bash benchmarks/device/copilot_sweep.sh stagger    # env.stagger_start=true
 set -o pipefail
-source benchmarks/device/setup.sh 2>&1 | tee "$OUT/setup.log"
+# sourced without a pipe: a pipeline runs in a subshell, which would drop its PYTHONPATH
+# (the first runs of this script lost mujoco that way; the lunar runs need none of it)
+source benchmarks/device/setup.sh > "$OUT/setup.log" 2>&1
+cat "$OUT/setup.log"
 nvidia-smi --query-gpu=name,memory.total --format=csv | tee -a "$OUT/setup.log"
 COMMON=(--set log.tensorboard=false --set log.progress=false --set log.keep_checkpoints=1
         --set log.updates_per_chunk=8 --set log.checkpoint_every_chunks=2
