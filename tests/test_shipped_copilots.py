@@ -1,0 +1,45 @@
+"""The shipped copilots against what docs/results.md reports for them (slow: each flies
+200 fresh episodes on the CPU and needs the paper's release in ../shared).
+
+One-sided exact binomial tests at the 0.1% level: a copilot whose true crash rate is the
+bound fails with probability below 1e-3, one clearly above it fails most of the time.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from rsajax import evaluate
+
+REPO = Path(__file__).resolve().parents[1]
+RELEASE = REPO.parent / "shared" / "rsa_release"
+HELD_OUT = "bc6,bc7,bc8,bc9,bc10,bc11"
+
+
+def p_at_least(k: int, n: int, p: float) -> float:
+    """P(X >= k) for X ~ Binomial(n, p)."""
+    return sum(math.comb(n, i) * p**i * (1 - p) ** (n - i) for i in range(k, n + 1))
+
+
+@pytest.mark.slow
+def test_held_out_people_do_not_crash_with_the_half_trained_copilot(tmp_path):
+    model = REPO / "models" / "copilots" / "drone_imitation_bc0-5.npz"
+    if not RELEASE.is_dir():
+        pytest.skip(f"{RELEASE} (the BC models) is not here")
+    n = 200
+    out = tmp_path / "scores.json"
+    code = evaluate.main(
+        ["--env", "drone_reacher", "--pilot", "imitation", "--pilot-models-include", HELD_OUT,
+         "--copilot", str(model), "--episodes", str(n), "--seed", "12345",  # not the seed measured
+         "--release", str(RELEASE), "--json", str(out)]
+    )  # fmt: skip
+    assert code == 0
+    summary = json.loads(out.read_text())
+    crashes = round(summary["crash_rate"] * n)
+    # docs/results.md: 0 of 1000 crash (0.95 alone); the issue's drone bound is 0.02
+    assert p_at_least(crashes, n, 0.02) > 1e-3, summary
+    assert summary["mean_residual_norm"] > 0.0  # the copilot really acted
