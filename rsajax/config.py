@@ -58,8 +58,8 @@ class EnvConfig:
     stagger_start: bool = False
     """Start each env's first episode a uniformly drawn number of steps into its time
     limit (0 to limit-1), so the envs' episodes are out of phase. Envs that all start
-    together end and restart together; with short rollouts (GPU presets: 32 steps of
-    16384 envs) every update then sees one phase of the episode only. The paper's
+    together end and restart together; with short rollouts (e.g. 16384 envs x 32 steps
+    on a GPU) every update then sees one phase of the episode only. The paper's
     rollouts (1024 steps) span whole episodes and need no stagger."""
     fuel_term: bool = True
     """Add the lunar fuel term min(0, 0.3*(m_applied-m_pilot) + 0.03*(s_applied-s_pilot))
@@ -108,9 +108,9 @@ class PPOConfig:
     """PPO ratio clip; the value loss is clipped by the same amount (see clip_value_loss)."""
     clip_value_loss: bool = True
     """Clip the value loss by `clip` around the rollout's values (paper: yes). The clip
-    lets a value move by at most `clip` per rollout, which the paper's 3052 rollouts
-    absorb but a GPU-sized run of ~100-200 big rollouts cannot (returns are ~100 in
-    size), so the GPU presets turn it off."""
+    lets a value move by at most `clip` per rollout: the paper's 3052 rollouts absorb
+    that, a wide GPU run of 100-200 big rollouts may not (returns are ~100 in size), so
+    the GPU runs of docs/training.md turn it off."""
     ent_coef: float = 0.01
     """Entropy bonus coefficient inside L_PPO."""
     vf_coef: float = 0.5
