@@ -121,17 +121,10 @@ def measure(config, length: int, repeats: int, pilot=None) -> dict:
 
     call()  # warm-up
     median, times = benchlib.median_time(call, repeats)
-    n_envs = config.env.n_envs
-    return {
-        "world": config.env.name,
-        "n_envs": n_envs,
-        "scan_length": length,
-        "compile_s": round(compile_s, 3),
-        "times_s": [round(t, 5) for t in times],
-        "median_s": median,
-        "steps_per_s": n_envs * length / median,
-        "flops_per_call_xla": benchlib.cost_flops(compiled),
-    }
+    return benchlib.scan_speed_row(
+        config.env.name, config.env.n_envs, length, compile_s, median, times,
+        flops_per_call_xla=benchlib.cost_flops(compiled),
+    )  # fmt: skip
 
 
 def load_config(path: str, n_envs: int, overrides=()):

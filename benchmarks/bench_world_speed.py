@@ -65,16 +65,10 @@ def measure(world_name: str, n_envs: int, length: int, repeats: int) -> dict:
         benchlib.block(carry)
 
     median, times = benchlib.median_time(call, repeats)
-    return {
-        "world": world_name,
-        "n_envs": n_envs,
-        "scan_length": length,
-        "compile_s": round(compile_s, 3),
-        "times_s": [round(t, 5) for t in times],
-        "median_s": median,
-        "steps_per_s": n_envs * length / median,
-        "episodes_ended_last_call": int(carry[2]),
-    }
+    return benchlib.scan_speed_row(
+        world_name, n_envs, length, compile_s, median, times,
+        episodes_ended_last_call=int(carry[2]),
+    )  # fmt: skip
 
 
 def main(argv=None) -> int:

@@ -196,3 +196,27 @@ def cost_flops(compiled: Any) -> float | None:
     if not cost or "flops" not in cost:
         return None
     return float(cost["flops"])
+
+
+def scan_speed_row(
+    world: str,
+    n_envs: int,
+    scan_length: int,
+    compile_s: float,
+    median: float,
+    times: Sequence[float],
+    **extra: Any,
+) -> dict[str, Any]:
+    """One result row of a benchmark timing a scan of `scan_length` steps over `n_envs`
+    envs: the timings as measured and env steps/s from the median call; `extra` adds
+    the benchmark's own fields."""
+    return {
+        "world": world,
+        "n_envs": n_envs,
+        "scan_length": scan_length,
+        "compile_s": round(compile_s, 3),
+        "times_s": [round(t, 5) for t in times],
+        "median_s": median,
+        "steps_per_s": n_envs * scan_length / median,
+        **extra,
+    }
