@@ -50,9 +50,10 @@ LATEST = "LATEST"
 PREFIX = "update_"
 FORMAT_VERSION = 1
 # keys a resumed run may change without changing what is being trained (n_devices only
-# changes the order of float32 sums across devices; checkpoints saved before the key
-# existed lack it)
+# changes the order of float32 sums across devices). Keys a checkpoint predates are
+# taken at their defaults (_with_defaults), not listed here.
 RESUMABLE_KEYS = ("total_steps", "log", "n_devices")
+_RESUMABLE_TEXT = "total_steps, log.* and n_devices"
 
 
 class CheckpointError(RuntimeError):
@@ -262,7 +263,7 @@ def restore(path: str | Path, template: Any, config: config_lib.TrainConfig) -> 
     diffs = _config_differences(_with_defaults(meta.get("config", {})), config_lib.to_dict(config))
     if diffs:
         raise CheckpointError(
-            f"checkpoint {path} was trained with another config (only total_steps and log.* "
+            f"checkpoint {path} was trained with another config (only {_RESUMABLE_TEXT} "
             "may change on resume):\n  " + "\n  ".join(diffs)
         )
     template_leaves, treedef = jax.tree.flatten(template)  # arrays or ShapeDtypeStructs
