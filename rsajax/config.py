@@ -175,6 +175,12 @@ class LogConfig:
     """Write TensorBoard event files into the run folder."""
     progress: bool = True
     """Print a progress line after every chunk."""
+    best_feasible: bool = True
+    """Also keep RUN/copilot_best.npz (and best_feasible.json): the copilot after the
+    chunk whose updates met the constraint on average (mean constraint margin >= 0) with
+    the lowest mean residual norm so far, warm-up chunks excluded. The paper's objective
+    (least residual subject to J >= d) picks among the iterates seen, as a guard against
+    a run that meets the constraint and later drifts from it."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -9,7 +9,10 @@ between chunks, prints a progress line, appends one JSON line per update to
 `log.checkpoint_every_chunks` chunks and at the end, a checkpoint (rsajax.checkpoint).
 The run folder also holds `config.yaml`, the resolved config, and, once the run has
 finished, `copilot.npz`: the trained copilot as one small model file (rsajax.export)
-that `rsajax.evaluate --copilot RUN`, `rsajax.play` and `rsajax.study` read.
+that `rsajax.evaluate --copilot RUN`, `rsajax.play` and `rsajax.study` read. With
+`log.best_feasible` (default on) it also keeps `copilot_best.npz` and
+`best_feasible.json`: the copilot after the chunk that met the constraint on average
+with the least mean residual so far (`best_feasible_candidate`).
 
 - `--resume` continues from the last good checkpoint; the key lives in the train state,
   so the result equals the run that never stopped. Metric lines written after that
@@ -101,6 +104,44 @@ def _rows(metrics: dict[str, np.ndarray], wall: float) -> list[dict]:
         row["wall_s"] = round(wall, 3)
         rows.append(row)
     return rows
+
+
+BEST_FEASIBLE_FILE = "best_feasible.json"
+BEST_COPILOT_FILE = "copilot_best.npz"
+
+
+def best_feasible_candidate(metrics: dict[str, np.ndarray]) -> dict | None:
+    """The chunk's summary if it qualifies for copilot_best.npz, else None.
+
+    A chunk qualifies when none of its updates was a warm-up update (the warm-up copilot
+    is flown at its mean, the exported one samples) and its updates met the constraint on
+    average: mean constraint margin (per env step, rewards minus d per ended episode)
+    >= 0. Candidates are ranked by their mean residual norm, lower is better."""
+    if np.any(metrics["warmup"] > 0):
+        return None
+    margin = float(np.mean(metrics["constraint_margin"]))
+    if not margin >= 0.0:
+        return None
+    return {
+        "update": int(metrics["update"][-1]),
+        "env_steps": int(metrics["env_steps"][-1]),
+        "constraint_margin": margin,
+        "constraint_return": float(np.mean(metrics["constraint_return"])),
+        "residual_norm": float(np.mean(metrics["residual_norm"])),
+        "crash_rate": float(np.mean(metrics["crash_rate"])),
+        "lambda": float(metrics["lambda"][-1]),
+    }
+
+
+def _read_best(path: Path) -> dict | None:
+    if not path.is_file():
+        return None
+    try:
+        best = json.loads(path.read_text())
+        float(best["residual_norm"])
+        return best
+    except (ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"{path}: unreadable best-feasible record ({err})") from err
 
 
 def _truncate_metrics(path: Path, last_update: int) -> None:
@@ -199,6 +240,35 @@ def run(
             keep=config.log.keep_checkpoints,
         )
 
+    best_path = run_dir / BEST_FEASIBLE_FILE
+    # a resumed run compares against what it found before the stop; replayed chunks
+    # reproduce the same candidates, so nothing is found twice
+    best = _read_best(best_path) if resume else None
+    if not resume:
+        best_path.unlink(missing_ok=True)
+        (run_dir / BEST_COPILOT_FILE).unlink(missing_ok=True)
+
+    def keep_if_best(state, metrics):
+        nonlocal best
+        candidate = best_feasible_candidate(metrics)
+        if candidate is None or (
+            best is not None and not candidate["residual_norm"] < best["residual_norm"]
+        ):
+            return
+        from rsajax.export import write_copilot
+
+        write_copilot(
+            run_dir / BEST_COPILOT_FILE,
+            config,
+            state,
+            extra={"selected": "best_feasible", "best_feasible": candidate},
+            replace=True,
+        )
+        tmp = best_path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(candidate, indent=1) + "\n")
+        tmp.replace(best_path)
+        best = candidate
+
     exit_code = 0
     chunks = 0
     steps_timed, seconds_timed = 0, 0.0
@@ -235,6 +305,8 @@ def run(
                         if k not in ("update", "env_steps", "wall_s"):
                             writer.add_scalar(f"train/{k}", v, row["env_steps"])
                 writer.flush()
+            if config.log.best_feasible:
+                keep_if_best(state, metrics)
             if config.log.progress:
                 rate = steps_timed / seconds_timed if seconds_timed > 0 else None
                 print(format_progress(rows[-1], d.total_steps, rate), file=out, flush=True)

@@ -175,3 +175,90 @@ def test_cli_writes_run_folder(tmp_path, capsys, monkeypatch):
     assert (run_dir / "config.yaml").is_file() and len(_metric_rows(run_dir)) == 2
     assert any((run_dir / "tb").iterdir())
     assert ckpt.latest(run_dir / "checkpoints").name == "update_00000002"
+
+
+def test_best_feasible_candidate_rules():
+    def chunk(margin, residual, warmup=0.0):
+        return {
+            "update": np.array([7, 8]),
+            "env_steps": np.array([448, 512]),
+            "warmup": np.array([warmup, 0.0], np.float32),
+            "constraint_margin": np.array(margin, np.float32),
+            "constraint_return": np.array([-40.0, -42.0], np.float32),
+            "residual_norm": np.array(residual, np.float32),
+            "crash_rate": np.array([0.0, 0.5], np.float32),
+            "lambda": np.array([3.0, 2.5], np.float32),
+        }
+
+    best = train.best_feasible_candidate(chunk([0.3, -0.1], [0.2, 0.4]))
+    assert best["update"] == 8 and best["env_steps"] == 512
+    assert best["constraint_margin"] == pytest.approx(0.1)  # met on average
+    assert best["residual_norm"] == pytest.approx(0.3)
+    assert best["crash_rate"] == pytest.approx(0.25) and best["lambda"] == pytest.approx(2.5)
+    assert train.best_feasible_candidate(chunk([0.1, -0.3], [0.2, 0.4])) is None  # not met
+    assert train.best_feasible_candidate(chunk([np.nan, 1.0], [0.2, 0.4])) is None
+    assert train.best_feasible_candidate(chunk([1.0, 1.0], [0.0, 0.0], warmup=1.0)) is None
+
+
+def _scripted_constraint_run(monkeypatch, script):
+    """A trainer whose chunks report the scripted (margin, residual norm) per update."""
+    config = tiny("total_steps=384", "log.keep_checkpoints=6")  # 6 updates, 1 per chunk
+    real = crppo.make_trainer(config)
+
+    def scripted_chunk(state, n):
+        state, metrics = real.run_chunk(state, n)
+        margin, residual = script[int(state.update)]
+        metrics = dict(
+            metrics,
+            constraint_margin=metrics["constraint_margin"] * 0 + margin,
+            residual_norm=metrics["residual_norm"] * 0 + residual,
+        )
+        return state, metrics
+
+    monkeypatch.setattr(crppo, "make_trainer", lambda c: real._replace(run_chunk=scripted_chunk))
+    return config
+
+
+def test_best_feasible_copilot_is_the_least_residual_chunk_that_met_the_constraint(
+    tmp_path, monkeypatch
+):
+    from rsajax.checkpoint_io import load_model
+
+    # updates 1-2 are warm-up (never chosen, though "met" with no residual); 4 has the
+    # least residual but misses the constraint; 5 beats 3; 6 does not beat 5
+    script = {1: (1.0, 0.0), 2: (1.0, 0.0), 3: (0.2, 0.5), 4: (-0.1, 0.1), 5: (0.05, 0.3),
+              6: (0.4, 0.35)}  # fmt: skip
+    config = _scripted_constraint_run(monkeypatch, script)
+    full = tmp_path / "full"
+    state, code = train.run(config, full)
+    assert code == 0 and int(state.update) == 6
+    best = json.loads((full / train.BEST_FEASIBLE_FILE).read_text())
+    assert best["update"] == 5 and best["residual_norm"] == pytest.approx(0.3)
+    assert best["constraint_margin"] == pytest.approx(0.05)
+    header, trees = load_model(full / train.BEST_COPILOT_FILE, kind="copilot")
+    assert header["selected"] == "best_feasible" and header["update"] == 5
+    # the file holds the copilot as it was after update 5, not the final one
+    at5 = ckpt.latest(full / "checkpoints").parent / "update_00000005"
+    template = jax.eval_shape(crppo.make_trainer(config).init, jax.random.PRNGKey(0))
+    saved, _ = ckpt.restore(at5, template, config)
+    _, final_trees = load_model(full / "copilot.npz", kind="copilot")
+    best_leaves = jax.tree.leaves(trees["policy"])
+    at5_leaves = [np.asarray(x) for x in jax.tree.leaves(saved.copilot.policy)]
+    final_leaves = jax.tree.leaves(final_trees["policy"])
+    assert all(np.array_equal(a, b) for a, b in zip(best_leaves, at5_leaves, strict=True))
+    assert not all(np.array_equal(a, b) for a, b in zip(best_leaves, final_leaves, strict=True))
+
+    # stopped after update 4 and resumed: the same choice, from the record kept on disk
+    split = tmp_path / "split"
+    train.run(config, split, max_chunks=4)
+    assert json.loads((split / train.BEST_FEASIBLE_FILE).read_text())["update"] == 3
+    train.run(config, split, resume=True)
+    assert json.loads((split / train.BEST_FEASIBLE_FILE).read_text()) == best
+
+
+def test_no_best_feasible_copilot_when_the_constraint_is_never_met(tmp_path, monkeypatch):
+    config = _scripted_constraint_run(monkeypatch, {u: (-0.5, 0.1) for u in range(1, 7)})
+    state, code = train.run(config, tmp_path / "r")
+    assert code == 0 and (tmp_path / "r" / "copilot.npz").is_file()
+    assert not (tmp_path / "r" / train.BEST_COPILOT_FILE).exists()
+    assert not (tmp_path / "r" / train.BEST_FEASIBLE_FILE).exists()
