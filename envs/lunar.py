@@ -145,10 +145,15 @@ class LunarParams:
     toi_root_iterations: int = struct.field(pytree_node=False, default=2)
     toi_velocity_iterations: int = struct.field(pytree_node=False, default=4)
     unroll_loops: bool = struct.field(pytree_node=False, default=False)
+    # sweeps per iteration of the solver's rolled loops (1 = one sweep per iteration):
+    # the same arithmetic, in fewer, longer loop iterations (on a GPU each iteration
+    # is its own launch of the sweep's kernels)
+    sweep_unroll: int = struct.field(pytree_node=False, default=1)
     block_motor: bool = struct.field(pytree_node=False, default=False)
 
 
 _STATIC_INT_FIELDS = (
+    "sweep_unroll",
     "velocity_iterations",
     "contact_iterations",
     "position_iterations",
@@ -211,6 +216,8 @@ def validate_params(params: LunarParams) -> LunarParams:
         raise ValueError("LunarParams.velocity_iterations must be >= 1")
     if params.reset_velocity_iterations < 1:
         raise ValueError("LunarParams.reset_velocity_iterations must be >= 1")
+    if params.sweep_unroll < 1:
+        raise ValueError("LunarParams.sweep_unroll must be >= 1")
     for lo, hi in (("leg0_lower", "leg0_upper"), ("leg1_lower", "leg1_upper")):
         if not np.all(np.asarray(getattr(params, lo)) < np.asarray(getattr(params, hi))):
             raise ValueError(f"LunarParams.{lo} must be < LunarParams.{hi}")

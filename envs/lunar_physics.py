@@ -962,14 +962,16 @@ def _loop_until_done(n, body, init):
 
 
 def _loop(n, body, init, unroll):
+    """n calls of body(i, carry): unrolled in Python when `unroll` is True, else a
+    fori_loop whose body holds `unroll` (an int >= 1; False = 1) consecutive calls."""
     if n == 0:
         return init
-    if unroll:
+    if unroll is True:
         x = init
         for i in range(n):
             x = body(i, x)
         return x
-    return jax.lax.fori_loop(0, n, body, init)
+    return jax.lax.fori_loop(0, n, body, init, unroll=max(1, min(int(unroll), n)))
 
 
 def _step_in_air(bodies, mem, params, vel_iters, pos_iters, unroll):
@@ -1084,7 +1086,7 @@ def step(
     dt = jnp.asarray(params.dt, F32)
     vel_iters = params.velocity_iterations if velocity_iterations is None else velocity_iterations
     pos_iters = params.position_iterations if position_iterations is None else position_iterations
-    unroll = params.unroll_loops
+    unroll = True if params.unroll_loops else params.sweep_unroll
     inv_m, inv_i = mass_props(params)
     friction = jnp.sqrt(jnp.asarray(params.leg_friction * params.ground_friction, F32))
     anchor_b, lower, upper, speed = _joint_frames(params)

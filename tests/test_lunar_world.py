@@ -323,6 +323,7 @@ def test_geometry_shapes():
         (dict(hull_mass=np.ones((2, 2))), "hull_mass"),
         (dict(leg0_lower=1.0), "leg0_lower"),
         (dict(velocity_iterations=0), "velocity_iterations"),
+        (dict(sweep_unroll=0), "sweep_unroll"),
         (dict(position_iterations=2.5), "position_iterations"),
         (dict(main_engine_power="strong"), "main_engine_power"),
     ],
@@ -336,3 +337,25 @@ def test_valid_params_pass():
     assert lunar.validate_params(PARAMS) is PARAMS
     batched = PARAMS.replace(gravity_y=np.full((4,), -10.0), main_engine_power=np.full((4,), 13.0))
     lunar.validate_params(batched)
+
+
+@pytest.mark.slow
+def test_sweep_unroll_does_the_same_arithmetic():
+    """Unrolled sweeps (several per loop iteration) give the rolled loop's states."""
+    cheap = PARAMS.replace(velocity_iterations=7, contact_iterations=7, position_iterations=3)
+    world, _ = make("lunar_lander")
+    key = jax.random.PRNGKey(5)
+    actions = jax.random.uniform(key, (60, 2), minval=-1.0, maxval=1.0)
+
+    def fly(params):
+        def body(state, action):
+            state = world.step(state, action, params)
+            return state, state.pipeline_state.bodies.com
+
+        state = world.reset(jax.random.PRNGKey(1), params)
+        return jax.lax.scan(body, state, actions)[1]
+
+    rolled = np.asarray(jax.jit(lambda: fly(cheap))())
+    unrolled = np.asarray(jax.jit(lambda: fly(cheap.replace(sweep_unroll=3)))())
+    assert np.all(np.isfinite(rolled))
+    np.testing.assert_allclose(unrolled, rolled, atol=1e-5)
