@@ -196,3 +196,36 @@ def test_plot_writes_png(tmp_path):
     out = tmp_path / "perf_world.png"
     bench_plot.main([str(src), "--out", str(out)])
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.slow  # two child processes compile the trainer: ~40 s
+def test_memory_writes_rows_and_a_fit(tmp_path):
+    args = ["--config", "configs/affine_test.yaml", "--n-envs", "4,64"]
+    args += [x for s in TINY_AFFINE for x in ("--set", s)]
+    payload = run_script("bench_memory", args, tmp_path)
+    rows = payload["rows"]
+    assert [r["n_envs"] for r in rows] == [4, 64] and all("error" not in r for r in rows)
+    for r in rows:
+        assert positive(r["xla_program_bytes"]) and positive(r["host_peak_bytes"])
+    # more envs, more memory: the [rollout, n_envs] buffers grow with the count
+    assert rows[1]["xla_program_bytes"] > rows[0]["xla_program_bytes"]
+    fit = payload["fits"]["configs/affine_test.yaml"]
+    assert fit["from_sizes"] == [4, 64] and positive(fit["bytes_per_env"])
+    # the line through both sizes gives back the larger size's bytes
+    predicted = fit["fixed_bytes"] + fit["bytes_per_env"] * 64
+    assert predicted == pytest.approx(rows[1]["xla_program_bytes"])
+    assert fit["largest_n_envs_extrapolated"] > 64
+
+
+def test_largest_fit_arithmetic():
+    import bench_memory
+
+    rows = [
+        {"n_envs": 10, "xla_program_bytes": 1_000 + 10 * 50},
+        {"n_envs": 30, "xla_program_bytes": 1_000 + 30 * 50},
+        {"n_envs": 20, "error": "timed out"},
+    ]
+    fit = bench_memory.largest_fit(rows, limit=1_000 + 50 * 1_000)
+    assert fit["bytes_per_env"] == pytest.approx(50) and fit["fixed_bytes"] == pytest.approx(1_000)
+    assert fit["largest_n_envs_extrapolated"] == 1_000
+    assert bench_memory.largest_fit(rows[:1], limit=10**9) is None  # one size: no line
