@@ -38,9 +38,9 @@ train imitation_wide 220 lunar_imitation --set ppo.minibatch_size=4096 --set lag
 train noisy_wide_pid 220 lunar_noisy --set ppo.minibatch_size=4096 --set lagrange.method=pid \
     --set lagrange.pid_kp=50 --set lagrange.pid_ki=10 &
 # 8x the gradient and multiplier steps (half the paper's count over 100M steps)
-train noisy_mb512 500 lunar_noisy --set ppo.minibatch_size=512 --set lagrange.lr=2e-3 &
-expert lunar_reacher 330 --env lunar_reacher &
-expert drone_reacher 200 --env drone_reacher --init models/experts/drone_reacher.npz &
+train noisy_mb512 470 lunar_noisy --set ppo.minibatch_size=512 --set lagrange.lr=2e-3 &
+expert lunar_reacher 300 --env lunar_reacher &
+expert drone_reacher 180 --env drone_reacher --init models/experts/drone_reacher.npz &
 wait
 cat "$OUT/summary.txt"
 ls -la "$OUT"
