@@ -177,8 +177,9 @@ class LogConfig:
     """Print a progress line after every chunk."""
     best_feasible: bool = True
     """Also keep RUN/copilot_best.npz (and best_feasible.json): the copilot after the
-    chunk whose updates met the constraint on average (mean constraint margin >= 0) with
-    the lowest mean residual norm so far, warm-up chunks excluded. The paper's objective
+    chunk whose ended episodes met the constraint (their mean return of the copilot's
+    reward >= lagrange.threshold) with the lowest mean residual norm so far, warm-up
+    chunks excluded. The paper's objective
     (least residual subject to J >= d) picks among the iterates seen, as a guard against
     a run that meets the constraint and later drifts from it."""
 

@@ -11,8 +11,9 @@ The run folder also holds `config.yaml`, the resolved config, and, once the run 
 finished, `copilot.npz`: the trained copilot as one small model file (rsajax.export)
 that `rsajax.evaluate --copilot RUN`, `rsajax.play` and `rsajax.study` read. With
 `log.best_feasible` (default on) it also keeps `copilot_best.npz` and
-`best_feasible.json`: the copilot after the chunk that met the constraint on average
-with the least mean residual so far (`best_feasible_candidate`).
+`best_feasible.json`: the copilot after the chunk whose ended episodes met the
+constraint (mean return >= d) with the least mean residual so far
+(`best_feasible_candidate`).
 
 - `--resume` continues from the last good checkpoint; the key lives in the train state,
   so the result equals the run that never stopped. Metric lines written after that
@@ -110,25 +111,33 @@ BEST_FEASIBLE_FILE = "best_feasible.json"
 BEST_COPILOT_FILE = "copilot_best.npz"
 
 
-def best_feasible_candidate(metrics: dict[str, np.ndarray]) -> dict | None:
+def best_feasible_candidate(metrics: dict[str, np.ndarray], threshold: float) -> dict | None:
     """The chunk's summary if it qualifies for copilot_best.npz, else None.
 
     A chunk qualifies when none of its updates was a warm-up update (the warm-up copilot
-    is flown at its mean, the exported one samples) and its updates met the constraint on
-    average: mean constraint margin (per env step, rewards minus d per ended episode)
-    >= 0. Candidates are ranked by their mean residual norm, lower is better."""
+    is flown at its mean, the exported one samples), some episodes ended in it, and the
+    mean return of those episodes (the copilot's reward, weighted by episodes) is at least
+    `threshold` (d): J >= d as the paper states the constraint. The per-step margin is
+    not the test: it counts + |d| for every episode that ends, so an update in which a
+    wave of long episodes ends shows a positive margin whatever their returns.
+    Candidates are ranked by their mean residual norm, lower is better."""
     if np.any(metrics["warmup"] > 0):
         return None
-    margin = float(np.mean(metrics["constraint_margin"]))
-    if not margin >= 0.0:
+    episodes = np.asarray(metrics["episodes"], np.float64)
+    if not episodes.sum() > 0:
+        return None
+    returns = np.asarray(metrics["constraint_return"], np.float64)
+    episode_return = float(np.sum(returns * episodes) / episodes.sum())
+    if not episode_return >= threshold:
         return None
     return {
         "update": int(metrics["update"][-1]),
         "env_steps": int(metrics["env_steps"][-1]),
-        "constraint_margin": margin,
-        "constraint_return": float(np.mean(metrics["constraint_return"])),
+        "constraint_return": episode_return,
+        "episodes": int(episodes.sum()),
+        "constraint_margin": float(np.mean(metrics["constraint_margin"])),
         "residual_norm": float(np.mean(metrics["residual_norm"])),
-        "crash_rate": float(np.mean(metrics["crash_rate"])),
+        "crash_rate": float(np.sum(np.asarray(metrics["crash_rate"]) * episodes) / episodes.sum()),
         "lambda": float(metrics["lambda"][-1]),
     }
 
@@ -250,7 +259,7 @@ def run(
 
     def keep_if_best(state, metrics):
         nonlocal best
-        candidate = best_feasible_candidate(metrics)
+        candidate = best_feasible_candidate(metrics, config.lagrange.threshold)
         if candidate is None or (
             best is not None and not candidate["residual_norm"] < best["residual_norm"]
         ):

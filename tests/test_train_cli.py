@@ -178,39 +178,47 @@ def test_cli_writes_run_folder(tmp_path, capsys, monkeypatch):
 
 
 def test_best_feasible_candidate_rules():
-    def chunk(margin, residual, warmup=0.0):
+    def chunk(returns, episodes, residual, warmup=0.0):
         return {
             "update": np.array([7, 8]),
             "env_steps": np.array([448, 512]),
             "warmup": np.array([warmup, 0.0], np.float32),
-            "constraint_margin": np.array(margin, np.float32),
-            "constraint_return": np.array([-40.0, -42.0], np.float32),
+            "episodes": np.array(episodes),
+            "constraint_return": np.array(returns, np.float32),
+            "constraint_margin": np.array([0.1, -0.3], np.float32),
             "residual_norm": np.array(residual, np.float32),
             "crash_rate": np.array([0.0, 0.5], np.float32),
             "lambda": np.array([3.0, 2.5], np.float32),
         }
 
-    best = train.best_feasible_candidate(chunk([0.3, -0.1], [0.2, 0.4]))
-    assert best["update"] == 8 and best["env_steps"] == 512
-    assert best["constraint_margin"] == pytest.approx(0.1)  # met on average
+    # episode-weighted: (3 x -40 + 1 x -60) / 4 = -45 >= d = -50, though one update missed
+    best = train.best_feasible_candidate(chunk([-40.0, -60.0], [3, 1], [0.2, 0.4]), -50.0)
+    assert best["update"] == 8 and best["env_steps"] == 512 and best["episodes"] == 4
+    assert best["constraint_return"] == pytest.approx(-45.0)
     assert best["residual_norm"] == pytest.approx(0.3)
-    assert best["crash_rate"] == pytest.approx(0.25) and best["lambda"] == pytest.approx(2.5)
-    assert train.best_feasible_candidate(chunk([0.1, -0.3], [0.2, 0.4])) is None  # not met
-    assert train.best_feasible_candidate(chunk([np.nan, 1.0], [0.2, 0.4])) is None
-    assert train.best_feasible_candidate(chunk([1.0, 1.0], [0.0, 0.0], warmup=1.0)) is None
+    assert best["crash_rate"] == pytest.approx(0.125) and best["lambda"] == pytest.approx(2.5)
+    assert best["constraint_margin"] == pytest.approx(-0.1)  # recorded, not the test
+    # (1 x -40 + 3 x -60) / 4 = -55 < -50
+    assert train.best_feasible_candidate(chunk([-40.0, -60.0], [1, 3], [0.2, 0.4]), -50.0) is None
+    assert train.best_feasible_candidate(chunk([0.0, 0.0], [0, 0], [0.2, 0.4]), -50.0) is None
+    assert train.best_feasible_candidate(chunk([np.nan, -1.0], [1, 1], [0.2, 0.4]), -50.0) is None
+    warm = chunk([-1.0, -1.0], [5, 5], [0.0, 0.0], warmup=1.0)
+    assert train.best_feasible_candidate(warm, -50.0) is None
 
 
 def _scripted_constraint_run(monkeypatch, script):
-    """A trainer whose chunks report the scripted (margin, residual norm) per update."""
+    """A trainer whose chunks report the scripted (episode return, residual norm) per
+    update, 5 episodes each, against the tiny setup's d = 100."""
     config = tiny("total_steps=384", "log.keep_checkpoints=6")  # 6 updates, 1 per chunk
     real = crppo.make_trainer(config)
 
     def scripted_chunk(state, n):
         state, metrics = real.run_chunk(state, n)
-        margin, residual = script[int(state.update)]
+        episode_return, residual = script[int(state.update)]
         metrics = dict(
             metrics,
-            constraint_margin=metrics["constraint_margin"] * 0 + margin,
+            episodes=metrics["episodes"] * 0 + 5,
+            constraint_return=metrics["constraint_return"] * 0 + episode_return,
             residual_norm=metrics["residual_norm"] * 0 + residual,
         )
         return state, metrics
@@ -226,15 +234,15 @@ def test_best_feasible_copilot_is_the_least_residual_chunk_that_met_the_constrai
 
     # updates 1-2 are warm-up (never chosen, though "met" with no residual); 4 has the
     # least residual but misses the constraint; 5 beats 3; 6 does not beat 5
-    script = {1: (1.0, 0.0), 2: (1.0, 0.0), 3: (0.2, 0.5), 4: (-0.1, 0.1), 5: (0.05, 0.3),
-              6: (0.4, 0.35)}  # fmt: skip
+    script = {1: (150.0, 0.0), 2: (150.0, 0.0), 3: (120.0, 0.5), 4: (99.0, 0.1),
+              5: (100.0, 0.3), 6: (140.0, 0.35)}  # fmt: skip
     config = _scripted_constraint_run(monkeypatch, script)
     full = tmp_path / "full"
     state, code = train.run(config, full)
     assert code == 0 and int(state.update) == 6
     best = json.loads((full / train.BEST_FEASIBLE_FILE).read_text())
     assert best["update"] == 5 and best["residual_norm"] == pytest.approx(0.3)
-    assert best["constraint_margin"] == pytest.approx(0.05)
+    assert best["constraint_return"] == pytest.approx(100.0) and best["episodes"] == 5
     header, trees = load_model(full / train.BEST_COPILOT_FILE, kind="copilot")
     assert header["selected"] == "best_feasible" and header["update"] == 5
     # the file holds the copilot as it was after update 5, not the final one
@@ -257,7 +265,7 @@ def test_best_feasible_copilot_is_the_least_residual_chunk_that_met_the_constrai
 
 
 def test_no_best_feasible_copilot_when_the_constraint_is_never_met(tmp_path, monkeypatch):
-    config = _scripted_constraint_run(monkeypatch, {u: (-0.5, 0.1) for u in range(1, 7)})
+    config = _scripted_constraint_run(monkeypatch, {u: (99.9, 0.1) for u in range(1, 7)})
     state, code = train.run(config, tmp_path / "r")
     assert code == 0 and (tmp_path / "r" / "copilot.npz").is_file()
     assert not (tmp_path / "r" / train.BEST_COPILOT_FILE).exists()
