@@ -666,15 +666,33 @@ def _looks_like_run(path: Path) -> bool:
 
 
 def _copilot_from_run(run: Path, world_name: str) -> Copilot:
-    """The copilot of a training run folder (see rsajax.train for the layout)."""
+    """The copilot of a training run folder (see rsajax.train for the layout): its final
+    copilot (RUN/copilot.npz) when the run finished, else the newest other exported
+    model file. copilot_best.npz is never picked for the folder: pass it by path."""
     from rsajax import copilot as cp
+    from rsajax.export import COPILOT_FILE
+    from rsajax.train import BEST_COPILOT_FILE
 
-    exported = sorted(run.glob("*.npz")) + sorted((run / "models").glob("*.npz"))
+    final = run / COPILOT_FILE
+    others = [
+        p
+        for p in list(run.glob("*.npz")) + list((run / "models").glob("*.npz"))
+        if p.name not in (COPILOT_FILE, BEST_COPILOT_FILE) and not p.name.startswith(".")
+    ]
+    exported = [final] if final.is_file() else sorted(others, key=lambda p: p.stat().st_mtime)
     if exported:
         params = _project_copilot_file(exported[-1], world_name)
         _check_copilot_layout(params, world_name, exported[-1])
         return Copilot(params=params, act=cp.copilot_act, name=run.name, source=str(exported[-1]))
-    raise EvaluationError(f"copilot run {run}: holds no exported copilot model (*.npz)")
+    hint = (
+        f"; its best feasible copilot is {run / BEST_COPILOT_FILE} (pass that path)"
+        if (run / BEST_COPILOT_FILE).is_file()
+        else ""
+    )
+    raise EvaluationError(
+        f"copilot run {run}: holds no exported copilot model (*.npz){hint}; "
+        f"`python -m rsajax.export {run}` writes one from its checkpoint"
+    )
 
 
 def _project_copilot_file(path: Path, world_name: str) -> Any:

@@ -327,15 +327,7 @@ def binomial_tail_le(k: int, n: int, p: float) -> float:
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "env",
-    [
-        "lunar_lander",
-        # trained for 55 s of GPU time: success 0.882 on 1000 episodes (docs/pilots.md);
-        # strict, so shipping a better file turns this into a pass to be unmarked
-        pytest.param(
-            "drone_reacher",
-            marks=pytest.mark.xfail(strict=True, reason="shipped drone expert: success 0.88"),
-        ),
-    ],
+    ["lunar_lander", "lunar_reacher", "drone_reacher"],
 )
 def test_shipped_expert_meets_the_target(env):
     path = SHIPPED / f"{env}.npz"

@@ -67,3 +67,24 @@ def test_export_refuses_to_overwrite_and_names_missing_runs(finished, tmp_path, 
     (tmp_path / "empty").mkdir()
     assert export.main([str(tmp_path / "empty")]) == 2
     assert "holds no complete checkpoint" in capsys.readouterr().err
+
+
+def test_a_run_folder_means_its_final_copilot_not_the_best_one(finished, tmp_path):
+    """copilot_best.npz sorts after copilot.npz; the folder still loads the final one."""
+    import shutil
+
+    run_dir, _ = finished
+    run = tmp_path / "run"
+    shutil.copytree(run_dir, run)
+    header, trees = load_model(run / export.COPILOT_FILE, "copilot")
+    zeroed = jax.tree.map(np.zeros_like, trees["policy"])
+    from rsajax.checkpoint_io import save_model
+
+    save_model(run / train.BEST_COPILOT_FILE, header, {"policy": zeroed, "value": trees["value"]})
+    loaded = evaluate.load_copilot_source(run, "affine")
+    assert Path(loaded.source).name == export.COPILOT_FILE
+    (run / export.COPILOT_FILE).unlink()
+    with pytest.raises(evaluate.EvaluationError, match="copilot_best.npz"):
+        evaluate.load_copilot_source(run, "affine")
+    best = evaluate.load_copilot_source(run / train.BEST_COPILOT_FILE, "affine")  # by path
+    assert Path(best.source).name == train.BEST_COPILOT_FILE
