@@ -150,7 +150,14 @@ def _read_best(path: Path) -> dict | None:
         float(best["residual_norm"])
         return best
     except (ValueError, KeyError, TypeError) as err:
-        raise ValueError(f"{path}: unreadable best-feasible record ({err})") from err
+        from rsajax.checkpoint import CheckpointError
+
+        # refused rather than restarted: a fresh record could replace the kept copilot
+        # with a worse one
+        raise CheckpointError(
+            f"{path}: unreadable best-feasible record ({err!r}); fix or move it (and "
+            f"{BEST_COPILOT_FILE} beside it) away to resume"
+        ) from err
 
 
 def _truncate_metrics(path: Path, last_update: int) -> None:
@@ -216,7 +223,14 @@ def run(
         )
     else:
         state = trainer.init(key)
+    best_path = run_dir / BEST_FEASIBLE_FILE
+    # a resumed run compares against what it found before the stop; replayed chunks
+    # reproduce the same candidates, so nothing is found twice
+    best = _read_best(best_path) if resume else None
     config_lib.save(config, run_dir / "config.yaml")  # after restore: a refusal changes nothing
+    if not resume:
+        best_path.unlink(missing_ok=True)
+        (run_dir / BEST_COPILOT_FILE).unlink(missing_ok=True)
 
     writer = None
     if config.log.tensorboard:
@@ -248,14 +262,6 @@ def run(
             int(state.env_steps),
             keep=config.log.keep_checkpoints,
         )
-
-    best_path = run_dir / BEST_FEASIBLE_FILE
-    # a resumed run compares against what it found before the stop; replayed chunks
-    # reproduce the same candidates, so nothing is found twice
-    best = _read_best(best_path) if resume else None
-    if not resume:
-        best_path.unlink(missing_ok=True)
-        (run_dir / BEST_COPILOT_FILE).unlink(missing_ok=True)
 
     def keep_if_best(state, metrics):
         nonlocal best

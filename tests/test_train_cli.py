@@ -263,6 +263,13 @@ def test_best_feasible_copilot_is_the_least_residual_chunk_that_met_the_constrai
     train.run(config, split, resume=True)
     assert json.loads((split / train.BEST_FEASIBLE_FILE).read_text()) == best
 
+    # a damaged record is refused on resume, naming it, and nothing is touched
+    (split / train.BEST_FEASIBLE_FILE).write_text("{not json")
+    kept = {name: (split / name).read_bytes() for name in (train.BEST_COPILOT_FILE, "config.yaml")}
+    with pytest.raises(ckpt.CheckpointError, match="best_feasible.json"):
+        train.run(tiny("total_steps=448", "log.keep_checkpoints=6"), split, resume=True)
+    assert {name: (split / name).read_bytes() for name in kept} == kept
+
 
 def test_no_best_feasible_copilot_when_the_constraint_is_never_met(tmp_path, monkeypatch):
     config = _scripted_constraint_run(monkeypatch, {u: (99.9, 0.1) for u in range(1, 7)})
