@@ -43,3 +43,31 @@ def test_held_out_people_do_not_crash_with_the_half_trained_copilot(tmp_path):
     # docs/results.md: 0 of 1000 crash (0.95 alone); the issue's drone bound is 0.02
     assert p_at_least(crashes, n, 0.02) > 1e-3, summary
     assert summary["mean_residual_norm"] > 0.0  # the copilot really acted
+
+
+def _scores(tmp_path, model, pilot, n):
+    out = tmp_path / f"{pilot}.json"
+    code = evaluate.main(
+        ["--env", "drone_reacher_paper", "--pilot", pilot, "--copilot", str(model),
+         "--episodes", str(n), "--seed", "12345",  # not the seed measured
+         "--release", str(RELEASE), "--json", str(out)]
+    )  # fmt: skip
+    assert code == 0
+    return json.loads(out.read_text())
+
+
+@pytest.mark.slow
+def test_drone_imitation_copilot_meets_both_drone_targets(tmp_path):
+    """docs/results.md: with the imitation surrogate crash 0.007 (target <= 0.02), with
+    the noisy expert success 0.866 (target >= 0.85), 1000 episodes each."""
+    model = REPO / "models" / "copilots" / "drone_imitation.npz"
+    if not RELEASE.is_dir():
+        pytest.skip(f"{RELEASE} (the release's pilots) is not here")
+    n = 200
+    people = _scores(tmp_path, model, "imitation", n)
+    assert p_at_least(round(people["crash_rate"] * n), n, 0.02) > 1e-3, people
+    noisy = _scores(tmp_path, model, "noisy", n)
+    successes = round(noisy["success_rate"] * n)
+    # P(X <= successes) under success = 0.85: too few successes fail the test
+    p_at_most = 1.0 - p_at_least(successes + 1, n, 0.85)
+    assert p_at_most > 1e-3, noisy
