@@ -38,16 +38,6 @@ import benchlib
 CONFIGS = ("configs/lunar_default.yaml", "configs/drone_noisy.yaml")
 
 
-def host_memory_total() -> int | None:
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemTotal:"):
-                return int(line.split()[1]) * 1024
-    except OSError:
-        return None
-    return None
-
-
 def child(path: str, n_envs: int, overrides: list[str], run: bool) -> dict:
     import jax
     from bench_train_speed import bench_config
@@ -167,7 +157,7 @@ def main(argv=None) -> int:
             print(f"  {path} {n} envs: {r.get('error') or _gib(r.get('xla_program_bytes'))}",
                   file=sys.stderr, flush=True)  # fmt: skip
         limit = next((r["device_limit_bytes"] for r in mine if r.get("device_limit_bytes")), None)
-        fit = largest_fit(mine, limit or host_memory_total())
+        fit = largest_fit(mine, limit or benchlib.host_memory_bytes())
         if fit is not None and args.check_fit:
             check = run_child(path, fit["largest_n_envs_extrapolated"], args.set, False,
                               args.timeout)  # fmt: skip

@@ -68,6 +68,17 @@ def _git_commit() -> str | None:
         return None
 
 
+def host_memory_bytes() -> int | None:
+    """The host's MemTotal (Linux), or None where /proc/meminfo is not there."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemTotal:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
 def machine() -> dict[str, Any]:
     """The record of where a benchmark ran (imports jax)."""
     import jax
@@ -78,6 +89,7 @@ def machine() -> dict[str, Any]:
         "date_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "cpu_model": cpu_model(),
         "cpu_cores": os.cpu_count(),
+        "host_memory_bytes": host_memory_bytes(),
         "load_average_start": load_average(),
         "platform": platform.platform(),
         "python": sys.version.split()[0],

@@ -25,35 +25,30 @@ def p_at_least(k: int, n: int, p: float) -> float:
     return sum(math.comb(n, i) * p**i * (1 - p) ** (n - i) for i in range(k, n + 1))
 
 
+def _scores(tmp_path, model, pilot, n, env="drone_reacher_paper", extra=()):
+    """Scores of `model` with `pilot` on n fresh episodes (rsajax.evaluate's JSON)."""
+    out = tmp_path / f"{pilot}.json"
+    code = evaluate.main(
+        ["--env", env, "--pilot", pilot, *extra, "--copilot", str(model),
+         "--episodes", str(n), "--seed", "12345",  # not the seed measured
+         "--release", str(RELEASE), "--json", str(out)]
+    )  # fmt: skip
+    assert code == 0
+    return json.loads(out.read_text())
+
+
 @pytest.mark.slow
 def test_held_out_people_do_not_crash_with_the_half_trained_copilot(tmp_path):
     model = REPO / "models" / "copilots" / "drone_imitation_bc0-5.npz"
     if not RELEASE.is_dir():
         pytest.skip(f"{RELEASE} (the BC models) is not here")
     n = 200
-    out = tmp_path / "scores.json"
-    code = evaluate.main(
-        ["--env", "drone_reacher", "--pilot", "imitation", "--pilot-models-include", HELD_OUT,
-         "--copilot", str(model), "--episodes", str(n), "--seed", "12345",  # not the seed measured
-         "--release", str(RELEASE), "--json", str(out)]
-    )  # fmt: skip
-    assert code == 0
-    summary = json.loads(out.read_text())
+    summary = _scores(tmp_path, model, "imitation", n, env="drone_reacher",
+                      extra=("--pilot-models-include", HELD_OUT))  # fmt: skip
     crashes = round(summary["crash_rate"] * n)
     # docs/results.md: 0 of 1000 crash (0.95 alone); the issue's drone bound is 0.02
     assert p_at_least(crashes, n, 0.02) > 1e-3, summary
     assert summary["mean_residual_norm"] > 0.0  # the copilot really acted
-
-
-def _scores(tmp_path, model, pilot, n):
-    out = tmp_path / f"{pilot}.json"
-    code = evaluate.main(
-        ["--env", "drone_reacher_paper", "--pilot", pilot, "--copilot", str(model),
-         "--episodes", str(n), "--seed", "12345",  # not the seed measured
-         "--release", str(RELEASE), "--json", str(out)]
-    )  # fmt: skip
-    assert code == 0
-    return json.loads(out.read_text())
 
 
 @pytest.mark.slow
