@@ -179,9 +179,9 @@ class LogConfig:
     """Also keep RUN/copilot_best.npz (and best_feasible.json): the copilot after the
     chunk whose ended episodes met the constraint (their mean return of the copilot's
     reward >= lagrange.threshold) with the lowest mean residual norm so far, warm-up
-    chunks excluded. The paper's objective
-    (least residual subject to J >= d) picks among the iterates seen, as a guard against
-    a run that meets the constraint and later drifts from it."""
+    chunks excluded. The paper's objective (least residual subject to J >= d) picks
+    among the iterates seen, as a guard against a run that meets the constraint and
+    later drifts from it."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -679,11 +679,12 @@ def _copilot_from_run(run: Path, world_name: str) -> Copilot:
         for p in list(run.glob("*.npz")) + list((run / "models").glob("*.npz"))
         if p.name not in (COPILOT_FILE, BEST_COPILOT_FILE) and not p.name.startswith(".")
     ]
-    exported = [final] if final.is_file() else sorted(others, key=lambda p: p.stat().st_mtime)
-    if exported:
-        params = _project_copilot_file(exported[-1], world_name)
-        _check_copilot_layout(params, world_name, exported[-1])
-        return Copilot(params=params, act=cp.copilot_act, name=run.name, source=str(exported[-1]))
+    newest = max(others, key=lambda p: p.stat().st_mtime, default=None)
+    source = final if final.is_file() else newest
+    if source is not None:
+        params = _project_copilot_file(source, world_name)
+        _check_copilot_layout(params, world_name, source)
+        return Copilot(params=params, act=cp.copilot_act, name=run.name, source=str(source))
     hint = (
         f"; its best feasible copilot is {run / BEST_COPILOT_FILE} (pass that path)"
         if (run / BEST_COPILOT_FILE).is_file()
