@@ -40,6 +40,9 @@ __all__ = [
     "save",
     "derived",
     "check_device_split",
+    "SweepConfig",
+    "SWEEPABLE_KEYS",
+    "load_sweep",
 ]
 
 
@@ -206,6 +209,36 @@ class TrainConfig:
     """Lagrange multiplier settings."""
     log: LogConfig = dataclasses.field(default_factory=LogConfig)
     """Driver settings (logging, checkpoints)."""
+
+
+# Keys in which the members of one sweep may differ: the trainer reads them from the
+# train state (rsajax.crppo.Hyper) or the pilot union, so one compile serves all members.
+SWEEPABLE_KEYS = (
+    "seed",
+    "pilot.kind",
+    "pilot.p_repeat",
+    "pilot.p_noise",
+    "pilot.p_switch",
+    "pilot.bc_models",
+    "lagrange.threshold",
+    "lagrange.lr",
+    "ppo.lr",
+    "ppo.ent_coef",
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    """Several copilots trained in one vmapped, jitted call (`python -m rsajax.sweep`)."""
+
+    members: tuple[str, ...] = ()
+    """Presets of the copilots to train (YAML files; a relative path is read from the
+    sweep file's folder). They may differ only in SWEEPABLE_KEYS; everything else (world,
+    sizes, schedules, total_steps) must be equal, since it shapes the one computation."""
+    seeds: tuple[int, ...] = (0,)
+    """Seeds: every member is trained once per seed; the presets' own seeds are replaced."""
+    set: tuple[str, ...] = ()
+    """KEY=VALUE overrides applied to every member, as `--set` of rsajax.train."""
 
 
 # ----------------------------------------------------------------------------- dict I/O
@@ -529,3 +562,68 @@ def derived(config: TrainConfig) -> types.SimpleNamespace:
         n_minibatches=batch // config.ppo.minibatch_size,
         total_steps=n_updates * batch,
     )
+
+
+def _flat(data: dict, prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in data.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+def load_sweep(
+    path: str | Path, overrides: list[str] | tuple[str, ...] = ()
+) -> tuple[SweepConfig, list[tuple[str, TrainConfig]]]:
+    """Read a sweep file; return it and its runs as (name, config), members x seeds in that
+    order, name = the member preset's file stem + "_s" + seed. `overrides` are applied to
+    every member after the sweep's own `set`. Refuses (ConfigError, naming the key and
+    the members) members that differ outside SWEEPABLE_KEYS, and n_devices other than 1
+    (a sweep's members share one device; split the sweep over processes instead)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"sweep file {path}: not found")
+    try:
+        loaded = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as err:
+        raise ConfigError(f"sweep file {path}: not valid YAML ({err})") from err
+    if not isinstance(loaded, dict):
+        raise ConfigError(f"sweep file {path}: expected a mapping at the top level")
+    sweep = _from_dict(SweepConfig, loaded)
+    if not sweep.members:
+        raise ConfigError(f"sweep file {path}: members: needs at least one preset")
+    if not sweep.seeds:
+        raise ConfigError(f"sweep file {path}: seeds: needs at least one seed")
+    if len(set(sweep.seeds)) != len(sweep.seeds):
+        raise ConfigError(f"sweep file {path}: seeds: {list(sweep.seeds)} repeats a seed")
+    stems = [Path(m).stem for m in sweep.members]
+    if len(set(stems)) != len(stems):
+        raise ConfigError(f"sweep file {path}: members: two presets share a file name {stems}")
+    runs: list[tuple[str, TrainConfig]] = []
+    for member, stem in zip(sweep.members, stems, strict=True):
+        preset = Path(member) if Path(member).is_absolute() else path.parent / member
+        for seed in sweep.seeds:
+            sets = list(sweep.set) + list(overrides) + [f"seed={seed}"]
+            try:
+                config = load(preset, sets)
+            except ConfigError as err:
+                raise ConfigError(f"sweep member {member}: {err}") from err
+            runs.append((f"{stem}_s{seed}", config))
+    first_name, first = runs[0]
+    reference = _flat(to_dict(first))
+    for name, config in runs:
+        if config.n_devices != 1:
+            raise ConfigError(
+                f"n_devices: a sweep runs its members on one device (member {name} asks "
+                f"for {config.n_devices}); run several sweeps for several devices"
+            )
+        flat = _flat(to_dict(config))
+        for key in reference:
+            if key not in SWEEPABLE_KEYS and flat[key] != reference[key]:
+                raise ConfigError(
+                    f"{key}: sweep members must agree outside {', '.join(SWEEPABLE_KEYS)}; "
+                    f"{first_name} has {reference[key]!r}, {name} has {flat[key]!r}"
+                )
+    return sweep, runs

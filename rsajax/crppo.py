@@ -47,15 +47,43 @@ from rsajax.networks import gaussian_entropy, gaussian_log_prob, gaussian_sample
 
 __all__ = [
     "TrainState",
+    "Hyper",
+    "hyper_from_config",
     "Trainer",
     "make_trainer",
     "make_train",
     "make_pilot",
     "fuel_term",
     "batched_autoreset_step",
+    "any_across",
     "env_mesh",
     "METRIC_NAMES",
 ]
+
+
+@struct.dataclass
+class Hyper:
+    """The settings that may differ between the members of one vmapped sweep
+    (`rsajax.sweep`). They live in the train state, so `jax.vmap` over states gives each
+    member its own; a single run holds its config's values. Every field is a scalar []."""
+
+    threshold: jax.Array  # float32, lagrange.threshold (d)
+    lambda_lr: jax.Array  # float32, lagrange.lr
+    lr: jax.Array  # float32, ppo.lr
+    ent_coef: jax.Array  # float32, ppo.ent_coef
+    pilot_index: jax.Array  # int32, the member of a union pilot that flies (0: one pilot)
+
+
+def hyper_from_config(config: TrainConfig, pilot_index: int = 0) -> Hyper:
+    """The `Hyper` of one config (`pilot_index` picks its pilot in a sweep's union)."""
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    return Hyper(
+        threshold=f32(config.lagrange.threshold),
+        lambda_lr=f32(config.lagrange.lr),
+        lr=f32(config.ppo.lr),
+        ent_coef=f32(config.ppo.ent_coef),
+        pilot_index=jnp.asarray(pilot_index, jnp.int32),
+    )
 
 
 @struct.dataclass
@@ -75,6 +103,7 @@ class TrainState:
     key: jax.Array  # [2] uint32
     update: jax.Array  # [] int32 updates done
     env_steps: jax.Array  # [] int32 env steps taken (all envs)
+    hyper: Hyper  # the settings a sweep varies (the config's own in a single run)
 
 
 class Transition(NamedTuple):
@@ -255,12 +284,22 @@ def make_pilot(config: TrainConfig, world, world_params):
     raise ConfigError(f"pilot.kind: {pc.kind!r} is not available for world {config.env.name!r}")
 
 
-def batched_autoreset_step(world, state, action, params):
+def any_across(flag: jax.Array, axis_name: str | None) -> jax.Array:
+    """`flag` ([] bool) or-ed over the members of an outer `vmap(..., axis_name=...)`, so a
+    `lax.cond` on it stays a branch under that vmap instead of becoming a select that runs
+    both sides (the sweep's runs then skip the resets together)."""
+    if axis_name is None:
+        return flag
+    return jax.lax.psum(flag.astype(jnp.int32), axis_name) > 0
+
+
+def batched_autoreset_step(world, state, action, params, axis_name: str | None = None):
     """`envs.core.autoreset_step` for a batch of envs, bit-identical to
     `jax.vmap(autoreset_step)`, but the resets are only computed in steps where some
     env finished (a `lax.cond` on the whole batch; resetting a lander costs a physics
     step, and most steps end no episode). state leaves [n, ...], action [n, act].
-    Under an outer vmap (over seeds) the cond becomes a select and both sides run."""
+    Under an outer vmap (over seeds) the cond becomes a select and both sides run,
+    unless that vmap's `axis_name` is given (`any_across`)."""
     stepped = jax.vmap(world.step, in_axes=(0, 0, None))(state, action, params)
     keys = jax.vmap(jax.random.split)(stepped.info["rng"])  # [n, 2, 2]
     rng, reset_key = keys[:, 0], keys[:, 1]
@@ -288,7 +327,7 @@ def batched_autoreset_step(world, state, action, params):
         info["final_obs"] = stepped.obs
         return stepped.replace(info=info)
 
-    return jax.lax.cond(jnp.any(done), with_resets, without_resets, None)
+    return jax.lax.cond(any_across(jnp.any(done), axis_name), with_resets, without_resets, None)
 
 
 def fuel_term(applied_action: jax.Array, pilot_action: jax.Array) -> jax.Array:
@@ -367,21 +406,23 @@ def _place_train_state(mesh: Mesh | None, ts: TrainState) -> TrainState:
 _TRAINERS: dict = {}
 
 
-def make_trainer(config: TrainConfig, pilot=None) -> Trainer:
+def make_trainer(config: TrainConfig, pilot=None, axis_name: str | None = None) -> Trainer:
     """Build the pure `init` / `run_chunk` of a config (the pilot may be given directly).
 
     Trainers built from the config alone are cached on the parts of the config that
     change the computation (not total_steps or log.*), so a driver that is restarted in
-    the same process (resume, tests) reuses the compiled chunk."""
-    if pilot is not None:
-        return _build_trainer(config, pilot)
+    the same process (resume, tests) reuses the compiled chunk. `axis_name` names the
+    outer vmap a sweep runs `run_updates` under (rsajax.sweep), so that the rollout's
+    conditional work is skipped for all members at once."""
+    if pilot is not None or axis_name is not None:
+        return _build_trainer(config, pilot, axis_name)
     core = dataclasses.replace(config, total_steps=1, log=LogConfig())
     if core not in _TRAINERS:
         _TRAINERS[core] = _build_trainer(core, None)
     return _TRAINERS[core]._replace(n_updates=derived(config).n_updates)
 
 
-def _build_trainer(config: TrainConfig, pilot) -> Trainer:
+def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> Trainer:
     d = derived(config)
     ppo, lag, env_cfg = config.ppo, config.lagrange, config.env
     n_envs, n_steps = env_cfg.n_envs, ppo.rollout_steps
@@ -397,13 +438,19 @@ def _build_trainer(config: TrainConfig, pilot) -> Trainer:
     v_reset = jax.vmap(world.reset, in_axes=(0, None))
 
     def v_step(state, action):
-        return batched_autoreset_step(world, state, action, world_params)
+        return batched_autoreset_step(world, state, action, world_params, axis_name)
 
     def lr_factor(env_steps):
         n_decays = (env_steps // ppo.lr_decay_every).astype(jnp.float32)
         return jnp.power(jnp.float32(ppo.lr_decay_factor), n_decays)
 
-    def init(key: jax.Array) -> TrainState:
+    def pilot_params(hyper: Hyper):
+        # a sweep's union pilot flies the member its state names; one pilot as it is
+        return pilots.select_member(pilot, hyper.pilot_index)
+
+    def init(key: jax.Array, hyper: Hyper | None = None) -> TrainState:
+        """A fresh train state; `hyper` (default: the config's) as rsajax.sweep gives it."""
+        hyper = hyper_from_config(config) if hyper is None else hyper
         key, k_cop, k_env, k_pilot_init, k_pilot_act = jax.random.split(key, 5)
         copilot = cp.init_copilot(k_cop, family, obs_size, act_size, tuple(ppo.hidden))
         env_state = v_reset(jax.random.split(k_env, n_envs), world_params)
@@ -414,7 +461,9 @@ def _build_trainer(config: TrainConfig, pilot) -> Trainer:
         # autoreset_step adds the finished episode's last obs; give the carry that leaf too
         env_state = env_state.replace(info={**env_state.info, "final_obs": env_state.obs})
         pilot_state = pilot.init(k_pilot_init, n_envs)
-        pilot_action, pilot_state = pilot.act(pilot.params, pilot_state, env_state.obs, k_pilot_act)
+        pilot_action, pilot_state = pilot.act(
+            pilot_params(hyper), pilot_state, env_state.obs, k_pilot_act
+        )
         lambda_param = losses.lagrange_param_init(lag.init)
         zeros = jnp.zeros((n_envs,), jnp.float32)
         ts = TrainState(
@@ -431,6 +480,7 @@ def _build_trainer(config: TrainConfig, pilot) -> Trainer:
             key=key,
             update=jnp.zeros((), jnp.int32),
             env_steps=jnp.zeros((), jnp.int32),
+            hyper=hyper,
         )
         return _place_train_state(mesh, ts)
 
@@ -445,6 +495,7 @@ def _build_trainer(config: TrainConfig, pilot) -> Trainer:
 
     def rollout(ts: TrainState, warmup: jax.Array):
         copilot = ts.copilot
+        flying_pilot = pilot_params(ts.hyper)
 
         def one_step(carry, key):
             env_state, pilot_state, pilot_action, ep_ret, ep_cost = carry
@@ -471,14 +522,17 @@ def _build_trainer(config: TrainConfig, pilot) -> Trainer:
                 # bootstrap value of the finished episode's last obs, with the pilot's
                 # action there (its state before the reset); the new state is discarded
                 final_obs = info["final_obs"]
-                final_action, _ = pilot.act(pilot.params, pilot_state, final_obs, k_trunc)
+                final_action, _ = pilot.act(flying_pilot, pilot_state, final_obs, k_trunc)
                 return cp.value(copilot, final_obs, final_action) * truncated
 
             trunc_value = jax.lax.cond(
-                jnp.any(truncated > 0.5), truncation_values, lambda _: jnp.zeros_like(value), None
+                any_across(jnp.any(truncated > 0.5), axis_name),
+                truncation_values,
+                lambda _: jnp.zeros_like(value),
+                None,
             )
             pilot_state = pilots.reset_done(pilot, pilot_state, done, k_reset)
-            next_action, pilot_state = pilot.act(pilot.params, pilot_state, stepped.obs, k_pilot)
+            next_action, pilot_state = pilot.act(flying_pilot, pilot_state, stepped.obs, k_pilot)
             ep_ret = ep_ret + env_reward
             ep_cost = ep_cost + reward
             transition = Transition(
@@ -526,7 +580,7 @@ def _build_trainer(config: TrainConfig, pilot) -> Trainer:
 
     # ---------------------------------------------------------------- losses
 
-    def copilot_loss(nets, mb, lam, key):
+    def copilot_loss(nets, mb, lam, ent_coef, key):
         copilot = cp.CopilotParams(
             policy=nets["policy"],
             value=nets["value"],
@@ -547,7 +601,7 @@ def _build_trainer(config: TrainConfig, pilot) -> Trainer:
             value_loss = losses.value_loss(values, mb["target"])
         entropy = jnp.mean(gaussian_entropy(log_std))
         penalty = losses.residual_penalty(gaussian_sample(key, mean, log_std), ppo.huber_delta)
-        l_ppo = losses.ppo_loss(surrogate, value_loss, entropy, ppo.vf_coef, ppo.ent_coef)
+        l_ppo = losses.ppo_loss(surrogate, value_loss, entropy, ppo.vf_coef, ent_coef)
         total = losses.constrained_policy_loss(penalty, l_ppo, lam)
         approx_kl = jnp.mean(
             (jnp.exp(log_prob - mb["log_prob"]) - 1.0) - (log_prob - mb["log_prob"])
@@ -590,8 +644,9 @@ def _build_trainer(config: TrainConfig, pilot) -> Trainer:
             "reward": flat(traj.reward),
             "done": flat(jnp.maximum(traj.terminated, traj.truncated)),
         }
-        lr = ppo.lr * lr_scale
-        lambda_lr = lag.lr * lr_scale
+        hyper = ts.hyper
+        lr = hyper.lr * lr_scale
+        lambda_lr = hyper.lambda_lr * lr_scale
 
         def minibatch_step(carry, xs):
             nets, opt_state, lambda_param, lambda_opt_state = carry
@@ -601,7 +656,7 @@ def _build_trainer(config: TrainConfig, pilot) -> Trainer:
                 if lag.method != "fixed"
                 else jnp.float32(lag.init)
             )
-            (total, aux), grads = copilot_grad(nets, mb, lam, key)
+            (total, aux), grads = copilot_grad(nets, mb, lam, hyper.ent_coef, key)
             # warm-up trains the value only: the policy's gradient is zeroed before the
             # clip (so it does not eat the norm budget) and its params kept as they were
             grads = {
@@ -622,7 +677,7 @@ def _build_trainer(config: TrainConfig, pilot) -> Trainer:
                 lambda_param,
                 jnp.sum(mb["reward"]),
                 jnp.sum(mb["done"]),
-                lag.threshold,
+                hyper.threshold,
                 mb_size,
             )
             if lag.method == "lagrangian":
@@ -656,7 +711,7 @@ def _build_trainer(config: TrainConfig, pilot) -> Trainer:
         pid = ts.pid
         if lag.method == "pid":
             margin = losses.constraint_margin(
-                jnp.sum(data["reward"]), jnp.sum(data["done"]), lag.threshold, batch
+                jnp.sum(data["reward"]), jnp.sum(data["done"]), hyper.threshold, batch
             )
             new_pid, lam = losses.pid_update(pid, -margin, lag.pid_kp, lag.pid_ki, lag.pid_kd)
             lam = jnp.maximum(lam, 1e-6)
@@ -694,7 +749,7 @@ def _build_trainer(config: TrainConfig, pilot) -> Trainer:
             episode_return=per_episode(traj.ended_return),
             constraint_return=per_episode(traj.ended_cost_return),
             constraint_margin=losses.constraint_margin(
-                jnp.sum(traj.reward), episodes, lag.threshold, batch
+                jnp.sum(traj.reward), episodes, ts.hyper.threshold, batch
             ),
             success_rate=per_episode(traj.success),
             crash_rate=per_episode(traj.crash),

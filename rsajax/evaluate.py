@@ -362,49 +362,35 @@ def evaluate(
 
 
 class PilotUnion:
-    """Several pilots behind one `act` function, chosen by a traced index.
+    """Several pilots behind one `act` function, chosen by a traced index
+    (`rsajax.pilots.union`).
 
     The world's step dominates compile time (minutes for the lunar solver on a small CPU),
     so the matrix compiles one rollout for all its pilots: `select(i)` returns a pilot
     whose params hold every member's params and the index i, and whose init/act are
-    shared, so `evaluate` reuses one compile. At run time `lax.switch` runs only the chosen
-    member's act. Members must give actions of one shape (the world's).
+    shared, so `evaluate` reuses one compile. Members must give actions of one shape.
     """
 
     def __init__(self, pilots: Sequence[Any]):
         if not pilots:
             raise EvaluationError("PilotUnion needs at least one pilot")
+        import rsajax.pilots as pilot_lib
+
         self.members = tuple(pilots)
-        members = self.members
-
-        def init(key, n_envs):
-            keys = jax.random.split(key, len(members))
-            return tuple(m.init(k, n_envs) for m, k in zip(members, keys, strict=True))
-
-        def act(params, pilot_state, obs, key):
-            def branch(j):
-                def run(operand):
-                    member_params, states, o, k = operand
-                    action, new = members[j].act(member_params[j], states[j], o, k)
-                    states = states[:j] + (new,) + states[j + 1 :]
-                    return action.astype(jnp.float32), states
-
-                return run
-
-            branches = [branch(j) for j in range(len(members))]
-            operand = (params["members"], pilot_state, obs, key)
-            return jax.lax.switch(params["which"], branches, operand)
-
-        self._init, self._act = init, act
+        try:
+            self._union = pilot_lib.union(
+                [pilot_lib.Pilot(m.params, m.init, m.act, m.name) for m in self.members]
+            )
+        except ValueError as error:
+            raise EvaluationError(str(error)) from error
 
     def select(self, index: int) -> SourcedPilot:
+        import rsajax.pilots as pilot_lib
+
         member = self.members[index]
-        params = {
-            "which": jnp.int32(index),
-            "members": tuple(m.params for m in self.members),
-        }
+        params = pilot_lib.select_member(self._union, index)
         return SourcedPilot(
-            params, self._init, self._act, member.name, getattr(member, "source", "")
+            params, self._union.init, self._union.act, member.name, getattr(member, "source", "")
         )
 
 

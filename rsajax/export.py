@@ -11,6 +11,7 @@ env steps, the multiplier and the code version. `rsajax.train` writes
 
     python -m rsajax.export runs/lunar_noisy                      # -> runs/lunar_noisy/copilot.npz
     python -m rsajax.export runs/lunar_noisy --out models/copilots/lunar_noisy.npz
+    python -m rsajax.export runs/lunar_3x3      # a sweep: RUN/<run>/copilot.npz for each run
 """
 
 from __future__ import annotations
@@ -130,15 +131,25 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help=f"model file to write (default RUN/{COPILOT_FILE})")
     ap.add_argument("--checkpoint", default=None, help="a checkpoint folder (default: latest)")
     args = ap.parse_args(argv)
+    from rsajax import sweep
     from rsajax.checkpoint_io import ModelFileError
     from rsajax.config import ConfigError
 
     try:
-        written = export_run(args.run_dir, args.out, args.checkpoint)
+        if sweep.is_sweep_folder(args.run_dir):
+            if args.out or args.checkpoint:
+                raise ExportError(
+                    f"{args.run_dir} is a sweep: its runs' copilots go to RUN/<run>/"
+                    f"{COPILOT_FILE} from the latest checkpoint (no --out, --checkpoint)"
+                )
+            written = sweep.export_sweep(args.run_dir)
+        else:
+            written = [export_run(args.run_dir, args.out, args.checkpoint)]
     except (ExportError, ModelFileError, ConfigError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    print(f"wrote {written}")
+    for path in written:
+        print(f"wrote {path}")
     return 0
 
 

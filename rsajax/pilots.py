@@ -28,6 +28,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
 from rsajax.networks import GaussianPolicy, TanhPolicy, gaussian_sample
 
@@ -42,6 +43,9 @@ __all__ = [
     "noisy",
     "imitation",
     "reset_done",
+    "union",
+    "UnionParams",
+    "select_member",
     "stack_params",
     "release_lunar_expert",
     "release_drone_expert",
@@ -326,6 +330,59 @@ def reset_done(pilot: Any, pilot_state: Any, done: jax.Array, key: jax.Array) ->
         return jnp.where(mask, new, old)
 
     return jax.tree.map(pick, fresh, pilot_state)
+
+
+@struct.dataclass
+class UnionParams:
+    """The params of a :func:`union` pilot: every member's params and the flying one."""
+
+    which: jax.Array  # [] int32 index of the member that acts
+    members: tuple  # each member's params, in order
+
+
+def union(members: Sequence[Pilot]) -> Pilot:
+    """Several pilots behind one ``init``/``act``; ``params.which`` picks the one that flies.
+
+    The state is the tuple of every member's state, so switching members keeps each one's
+    own. ``act`` runs ``lax.switch`` on ``which``: one member at run time, or (under a vmap
+    over ``which``, as a sweep of several pilots does) every member with the chosen
+    action selected. All members must give actions of one size. One compile then serves
+    every member (the evaluator's matrix and the sweep rely on this)."""
+    members = tuple(members)
+    if not members:
+        raise ValueError("union: needs at least one pilot")
+    sizes = {m.action_size for m in members if m.action_size is not None}
+    if len(sizes) > 1:
+        raise ValueError(f"union: the pilots give actions of different sizes {sorted(sizes)}")
+
+    def init(key, n_envs):
+        keys = jax.random.split(key, len(members))
+        return tuple(m.init(k, n_envs) for m, k in zip(members, keys, strict=True))
+
+    def branch(j):
+        def run(operand):
+            member_params, states, obs, key = operand
+            action, new = members[j].act(member_params[j], states[j], obs, key)
+            return action.astype(jnp.float32), states[:j] + (new,) + states[j + 1 :]
+
+        return run
+
+    branches = [branch(j) for j in range(len(members))]
+
+    def act(params, state, obs, key):
+        return jax.lax.switch(params.which, branches, (params.members, state, obs, key))
+
+    params = UnionParams(which=jnp.zeros((), jnp.int32), members=tuple(m.params for m in members))
+    name = "union[" + ",".join(m.name for m in members) + "]"
+    return Pilot(params, init, act, name, next(iter(sizes), None))
+
+
+def select_member(pilot: Pilot, index: Any) -> Any:
+    """``pilot.params`` with member ``index`` (int or traced int32) flying when ``pilot``
+    is a :func:`union`; a single pilot's params unchanged (``index`` must then be 0)."""
+    if isinstance(pilot.params, UnionParams):
+        return pilot.params.replace(which=jnp.asarray(index, jnp.int32))
+    return pilot.params
 
 
 # ----------------------------------------------------------------------------------------

@@ -160,6 +160,73 @@ def _read_best(path: Path) -> dict | None:
         ) from err
 
 
+def keep_if_best(run_dir: Path, config, state, metrics: dict, best: dict | None) -> dict | None:
+    """Write RUN/copilot_best.npz and best_feasible.json when this chunk's `metrics` make a
+    better best-feasible candidate than `best` (`best_feasible_candidate`, fewer residual
+    is better); returns the best record now."""
+    candidate = best_feasible_candidate(metrics, config.lagrange.threshold)
+    if candidate is None or (
+        best is not None and not candidate["residual_norm"] < best["residual_norm"]
+    ):
+        return best
+    from rsajax.export import write_copilot
+
+    write_copilot(
+        run_dir / BEST_COPILOT_FILE,
+        config,
+        state,
+        extra={"selected": "best_feasible", "best_feasible": candidate},
+        replace=True,
+    )
+    best_path = run_dir / BEST_FEASIBLE_FILE
+    tmp = best_path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(candidate, indent=1) + "\n")
+    tmp.replace(best_path)
+    return candidate
+
+
+def write_metric_rows(run_dir: Path, rows: list[dict], writer=None) -> None:
+    """Append one JSON line per update to RUN/metrics.jsonl (and the TensorBoard writer)."""
+    with (run_dir / "metrics.jsonl").open("a") as f:
+        for row in rows:
+            f.write(json.dumps(row) + "\n")
+    if writer is not None:
+        for row in rows:
+            for k, v in row.items():
+                if k not in ("update", "env_steps", "wall_s"):
+                    writer.add_scalar(f"train/{k}", v, row["env_steps"])
+        writer.flush()
+
+
+class InterruptFlag:
+    """Between `install()` and `restore()`, the first SIGINT sets `.raised` (the driver
+    finishes its chunk, checkpoints and exits 130); a second one interrupts at once."""
+
+    def __init__(self, out):
+        self.raised = False
+        self._out = out
+        self._previous = None
+
+    def _handle(self, signum, frame):
+        if self.raised:
+            raise KeyboardInterrupt
+        self.raised = True
+        print(
+            "\nSIGINT: finishing this chunk, then saving a checkpoint", file=self._out, flush=True
+        )
+
+    def install(self) -> InterruptFlag:
+        try:
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        except ValueError:  # not the main thread
+            self._previous = None
+        return self
+
+    def restore(self) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+
+
 def _truncate_metrics(path: Path, last_update: int) -> None:
     """Drop metric lines written after the checkpoint a resumed run continues from."""
     if not path.is_file():
@@ -238,20 +305,6 @@ def run(
 
         writer = SummaryWriter(str(run_dir / "tb"))
 
-    interrupted = {"flag": False}
-
-    def on_sigint(signum, frame):
-        if interrupted["flag"]:
-            raise KeyboardInterrupt
-        interrupted["flag"] = True
-        print("\nSIGINT: finishing this chunk, then saving a checkpoint", file=out, flush=True)
-
-    previous_handler = None
-    try:
-        previous_handler = signal.signal(signal.SIGINT, on_sigint)
-    except ValueError:  # not the main thread
-        previous_handler = None
-
     def save_checkpoint(state):
         update = int(state.update)
         return ckpt.save(
@@ -263,31 +316,11 @@ def run(
             keep=config.log.keep_checkpoints,
         )
 
-    def keep_if_best(state, metrics):
-        nonlocal best
-        candidate = best_feasible_candidate(metrics, config.lagrange.threshold)
-        if candidate is None or (
-            best is not None and not candidate["residual_norm"] < best["residual_norm"]
-        ):
-            return
-        from rsajax.export import write_copilot
-
-        write_copilot(
-            run_dir / BEST_COPILOT_FILE,
-            config,
-            state,
-            extra={"selected": "best_feasible", "best_feasible": candidate},
-            replace=True,
-        )
-        tmp = best_path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(candidate, indent=1) + "\n")
-        tmp.replace(best_path)
-        best = candidate
-
     exit_code = 0
     chunks = 0
     steps_timed, seconds_timed = 0, 0.0
     start_wall = time.time()
+    interrupted = InterruptFlag(out).install()
     try:
         while int(state.update) < trainer.n_updates:
             if max_chunks is not None and chunks >= max_chunks:
@@ -311,24 +344,16 @@ def run(
             state = new_state
             chunks += 1
             rows = _rows(metrics, time.time() - start_wall)
-            with metrics_path.open("a") as f:
-                for row in rows:
-                    f.write(json.dumps(row) + "\n")
-            if writer is not None:
-                for row in rows:
-                    for k, v in row.items():
-                        if k not in ("update", "env_steps", "wall_s"):
-                            writer.add_scalar(f"train/{k}", v, row["env_steps"])
-                writer.flush()
+            write_metric_rows(run_dir, rows, writer)
             if config.log.best_feasible:
-                keep_if_best(state, metrics)
+                best = keep_if_best(run_dir, config, state, metrics, best)
             if config.log.progress:
                 rate = steps_timed / seconds_timed if seconds_timed > 0 else None
                 print(format_progress(rows[-1], d.total_steps, rate), file=out, flush=True)
             finished = int(state.update) >= trainer.n_updates
-            if interrupted["flag"] or finished or chunks % config.log.checkpoint_every_chunks == 0:
+            if interrupted.raised or finished or chunks % config.log.checkpoint_every_chunks == 0:
                 path = save_checkpoint(state)
-                if interrupted["flag"]:
+                if interrupted.raised:
                     print(f"saved {path}; continue with --resume", file=out, flush=True)
                     exit_code = 130
                     break
@@ -338,8 +363,7 @@ def run(
     finally:
         if writer is not None:
             writer.close()
-        if previous_handler is not None:
-            signal.signal(signal.SIGINT, previous_handler)
+        interrupted.restore()
     if exit_code == 0 and int(state.update) >= trainer.n_updates:
         # the finished run's copilot as one small model file for evaluate/play/study
         from rsajax.export import COPILOT_FILE, write_copilot

@@ -133,6 +133,18 @@ def test_train_speed_writes_rows(tmp_path):
         assert r["steps_per_call"] == r["n_envs"] * 16
 
 
+def test_sweep_speed_writes_both_rates(tmp_path):
+    args = ["--config", "configs/sweep_affine_test.yaml", "--repeats", "1"]
+    args += [x for s in TINY_AFFINE for x in ("--set", s)] + ["--set", "env.n_envs=4"]
+    payload = run_script("bench_sweep_speed", args, tmp_path)
+    assert payload["runs"] == ["affine_test_s0", "affine_test_s1"]
+    assert payload["steps_per_run_per_call"] == 4 * 16
+    assert positive(payload["sweep"]["steps_per_s"])
+    assert [r["run"] for r in payload["alone"]] == ["affine_test_s0"]
+    ratio = payload["sweep"]["steps_per_s"] / payload["alone"][0]["steps_per_s"]
+    assert payload["ratio_sweep_to_alone"] == pytest.approx(ratio)
+
+
 def test_fit_minibatch():
     import benchlib
 
