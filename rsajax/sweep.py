@@ -334,9 +334,10 @@ def _progress(names, per_run, total_steps: int, n_runs: int, rate) -> str:
     for name, m in zip(names, per_run, strict=True):
         episodes = int(m["episodes"][-1])
         ret = f"{m['constraint_return'][-1]:8.2f}" if episodes else "       -"
+        crash = f"{m['crash_rate'][-1]:.2f}" if episodes else "   -"
         lines.append(
             f"  {name:<{width}} J {ret} lambda {m['lambda'][-1]:8.3f} "
-            f"|a_r| {m['residual_norm'][-1]:.3f} crash {m['crash_rate'][-1]:.2f}"
+            f"|a_r| {m['residual_norm'][-1]:.3f} crash {crash}"
         )
     return "\n".join(lines)
 

@@ -241,3 +241,25 @@ def test_largest_fit_arithmetic():
     assert fit["bytes_per_env"] == pytest.approx(50) and fit["fixed_bytes"] == pytest.approx(1_000)
     assert fit["largest_n_envs_extrapolated"] == 1_000
     assert bench_memory.largest_fit(rows[:1], limit=10**9) is None  # one size: no line
+
+
+@pytest.mark.slow
+def test_lunar_constraint_parts_adds_up(tmp_path):
+    out = tmp_path / "parts.json"
+    done = subprocess.run(
+        [sys.executable, str(BENCH / "lunar_constraint_parts.py"), "--episodes", "6",
+         "noisy=none", "noisy=release", "--json", str(out)],
+        capture_output=True, text=True, timeout=900, cwd=tmp_path,
+        env=dict(os.environ, JAX_PLATFORMS="cpu"),
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["pilot"], r["copilot"]) for r in rows] == [("noisy", "none"), ("noisy", "release")]
+    for r in rows:
+        # every episode ends in exactly one way
+        assert r["crash"] + r["rest"] + r["timeout"] == pytest.approx(1.0)
+        assert 0.0 <= r["legs_down_at_end"] <= 2.0 and r["fuel_charged"] >= 0.0
+    # without a copilot the applied action is the pilot's: the fuel term is 0, J = R_general
+    assert rows[0]["residual_norm"] == 0.0 and rows[1]["residual_norm"] > 0.0
+    assert rows[0]["J"] == pytest.approx(rows[0]["R_general"], abs=1e-4)
+    assert rows[1]["J"] <= rows[1]["R_general"] + 1e-4  # the fuel term is never positive
