@@ -66,3 +66,21 @@ def test_drone_imitation_copilot_meets_both_drone_targets(tmp_path):
     # P(X <= successes) under success = 0.85: too few successes fail the test
     p_at_most = 1.0 - p_at_least(successes + 1, n, 0.85)
     assert p_at_most > 1e-3, noisy
+
+
+@pytest.mark.slow
+def test_lunar_laggy_copilot_helps_the_laggy_pilot_as_the_papers_does(tmp_path):
+    """docs/results.md: with the laggy pilot 0.603 success / 0.344 crash on 1000 episodes
+    (paper 0.552 / 0.397), where the pilot alone gives 0.413 / 0.555. On 200 fresh
+    episodes the copilot must beat the pilot alone significantly: a copilot no better
+    than no copilot fails (crash at the 0.1% level, success at 1%); the shipped one
+    fails by chance with probability about 0.1% each."""
+    model = REPO / "models" / "copilots" / "lunar_laggy.npz"
+    if not RELEASE.is_dir():
+        pytest.skip(f"{RELEASE} (the release's expert) is not here")
+    n = 200
+    laggy = _scores(tmp_path, model, "laggy", n, env="lunar_lander")
+    successes = round(laggy["success_rate"] * n)
+    crashes = round(laggy["crash_rate"] * n)
+    assert p_at_least(successes, n, 0.413) < 1e-2, laggy
+    assert 1.0 - p_at_least(crashes + 1, n, 0.555) < 1e-3, laggy  # P(X <= crashes)
