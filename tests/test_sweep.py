@@ -81,13 +81,16 @@ def test_load_sweep_gives_members_times_seeds_and_refuses_what_cannot_be_vmapped
 
 
 def test_each_sweep_member_equals_its_run_alone(tmp_path):
-    _, runs = C.load_sweep(_sweep_file(tmp_path, **MEMBERS))
+    # one seed each: the program is then the CLI test's below (one compile for both)
+    _, runs = C.load_sweep(_sweep_file(tmp_path, seeds=(0,), **MEMBERS))
     trainer = sweep.make_sweep_trainer(runs)
-    assert trainer.pilot_index == [0, 0, 1, 1]
+    assert trainer.pilot_index == [0, 1]
     n = trainer.n_updates
     state, metrics = trainer.run_chunk(trainer.init(trainer.keys()), n)
+    alone_trainers = {}
     for i, (name, config) in enumerate(runs):
-        alone = crppo.make_trainer(config)
+        # one compile per preset: a seed only changes the key
+        alone = alone_trainers.setdefault(name.rsplit("_s", 1)[0], crppo.make_trainer(config))
         alone_state, alone_metrics = alone.run_chunk(alone.init(jax.random.PRNGKey(config.seed)), n)
         # warm-up updates (the first two) are identical: same data, same value steps
         for k in ("episode_return", "value_loss", "lambda", "lr"):
@@ -106,9 +109,10 @@ def test_each_sweep_member_equals_its_run_alone(tmp_path):
             # that grows to about 1e-5 in the observations (measured), policies ~1e-7
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=5e-5)
     # the members did train differently: the thresholds and lambda lrs differ
-    assert not np.allclose(metrics["lambda"][0], metrics["lambda"][2])
+    assert not np.allclose(metrics["lambda"][0], metrics["lambda"][1])
 
 
+@pytest.mark.slow  # three sweeps and an export (~35 s); the default suite keeps the equality
 def test_sweep_cli_writes_a_run_folder_per_member_and_resumes_equal(tmp_path, capsys):
     path = _sweep_file(tmp_path, seeds=(0,), **MEMBERS)
     spec, runs = C.load_sweep(path)
