@@ -133,6 +133,7 @@ def test_train_speed_writes_rows(tmp_path):
         assert r["steps_per_call"] == r["n_envs"] * 16
 
 
+@pytest.mark.slow  # a vmapped and a single trainer compiled in a subprocess (~35 s)
 def test_sweep_speed_writes_both_rates(tmp_path):
     args = ["--config", "configs/sweep_affine_test.yaml", "--repeats", "1"]
     args += [x for s in TINY_AFFINE for x in ("--set", s)] + ["--set", "env.n_envs=4"]
