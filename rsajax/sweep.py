@@ -14,7 +14,7 @@ against the world's cost.
 
 Each member's result equals the same preset trained alone with `rsajax.train` (same
 seed, same data order), to float32 rounding: vmapping changes how XLA batches the sums
-(tests/test_sweep.py checks it within a tolerance, and the first updates exactly).
+(tests/test_sweep.py: metrics, params and world states within 1e-5 after 4 updates).
 
 Run folder:
 
