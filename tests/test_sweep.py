@@ -92,7 +92,7 @@ def test_each_sweep_member_equals_its_run_alone(tmp_path):
         # one compile per preset: a seed only changes the key
         alone = alone_trainers.setdefault(name.rsplit("_s", 1)[0], crppo.make_trainer(config))
         alone_state, alone_metrics = alone.run_chunk(alone.init(jax.random.PRNGKey(config.seed)), n)
-        # warm-up updates (the first two) are identical: same data, same value steps
+        # every update's metrics, to float32 rounding (measured: at most 8e-7)
         for k in ("episode_return", "value_loss", "lambda", "lr"):
             np.testing.assert_allclose(
                 metrics[k][i], alone_metrics[k], rtol=2e-5, atol=1e-6, err_msg=f"{name} {k}"
