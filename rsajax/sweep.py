@@ -363,28 +363,15 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    from rsajax.checkpoint import CheckpointError
 
-    try:
+    def call() -> int:
         sweep, runs = config_lib.load_sweep(args.config, args.set)
         if args.print_config:
             print(yaml.safe_dump(_sweep_record(sweep, runs), sort_keys=False))
             return 0
-        _, code = run_sweep(sweep, runs, args.run_dir, resume=args.resume)
-    except config_lib.ConfigError as err:
-        print(f"config error: {err}", file=sys.stderr)
-        return 2
-    except CheckpointError as err:
-        print(f"checkpoint error: {err}", file=sys.stderr)
-        return 4
-    except OSError as err:
-        print(
-            f"i/o error: {err}; the last good checkpoint (if any) is kept, continue with "
-            "--resume once the problem is fixed",
-            file=sys.stderr,
-        )
-        return 5
-    return code
+        return run_sweep(sweep, runs, args.run_dir, resume=args.resume)[1]
+
+    return train_lib.exit_code_of(call)
 
 
 if __name__ == "__main__":

@@ -421,10 +421,16 @@ def main(argv: list[str] | None = None) -> int:
 
         print(yaml.safe_dump(config_lib.to_dict(config), sort_keys=False))
         return 0
+    return exit_code_of(lambda: run(config, args.run_dir, resume=args.resume)[1])
+
+
+def exit_code_of(call) -> int:
+    """Run `call()`, a driver that returns its exit code, and turn the drivers' errors
+    into the documented codes (module docstring): 2 config, 4 checkpoint, 5 I/O."""
     from rsajax.checkpoint import CheckpointError
 
     try:
-        _, code = run(config, args.run_dir, resume=args.resume)
+        return call()
     except config_lib.ConfigError as err:
         print(f"config error: {err}", file=sys.stderr)
         return 2
@@ -438,7 +444,6 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 5
-    return code
 
 
 if __name__ == "__main__":
