@@ -156,13 +156,7 @@ def run_sweep(
     out = sys.stdout if out is None else out
     run_dir = Path(run_dir)
     ckpt_dir = run_dir / "checkpoints"
-    if not resume and ckpt.list_checkpoints(ckpt_dir):
-        raise ckpt.CheckpointError(
-            f"{run_dir} already holds checkpoints; pass --resume to continue it or choose "
-            "another --run-dir"
-        )
-    if resume and ckpt.latest(ckpt_dir) is None:
-        raise ckpt.CheckpointError(f"--resume: no checkpoint in {ckpt_dir}")
+    train_lib.check_checkpoints(run_dir, resume)
     run_dir.mkdir(parents=True, exist_ok=True)
     names = [name for name, _ in runs]
     configs = [config for _, config in runs]

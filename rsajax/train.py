@@ -227,6 +227,21 @@ class InterruptFlag:
             signal.signal(signal.SIGINT, self._previous)
 
 
+def check_checkpoints(run_dir: Path, resume: bool) -> None:
+    """Refuse (CheckpointError) a fresh start over RUN/checkpoints, or a resume without
+    one, before anything is built or written."""
+    from rsajax import checkpoint as ckpt
+
+    ckpt_dir = run_dir / "checkpoints"
+    if not resume and ckpt.list_checkpoints(ckpt_dir):
+        raise ckpt.CheckpointError(
+            f"{run_dir} already holds checkpoints; pass --resume to continue it or choose "
+            "another --run-dir"
+        )
+    if resume and ckpt.latest(ckpt_dir) is None:
+        raise ckpt.CheckpointError(f"--resume: no checkpoint in {ckpt_dir}")
+
+
 def _truncate_metrics(path: Path, last_update: int) -> None:
     """Drop metric lines written after the checkpoint a resumed run continues from."""
     if not path.is_file():
@@ -264,13 +279,7 @@ def run(
     run_dir = Path(run_dir)
     ckpt_dir = run_dir / "checkpoints"
     metrics_path = run_dir / "metrics.jsonl"
-    if not resume and ckpt.list_checkpoints(ckpt_dir):
-        raise ckpt.CheckpointError(
-            f"{run_dir} already holds checkpoints; pass --resume to continue it or choose "
-            "another --run-dir"
-        )
-    if resume and ckpt.latest(ckpt_dir) is None:
-        raise ckpt.CheckpointError(f"--resume: no checkpoint in {ckpt_dir}")
+    check_checkpoints(run_dir, resume)
 
     # an unwritable run folder fails here, before anything is compiled (OSError -> exit 5)
     run_dir.mkdir(parents=True, exist_ok=True)
