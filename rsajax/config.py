@@ -67,6 +67,12 @@ class EnvConfig:
     fuel_term: bool = True
     """Add the lunar fuel term min(0, 0.3*(m_applied-m_pilot) + 0.03*(s_applied-s_pilot))
     to the copilot's reward (lunar worlds only)."""
+    solver_unroll: int = 1
+    """Lunar worlds: Box2D solver sweeps per rolled loop iteration
+    (`LunarParams.sweep_unroll`). The same arithmetic for any value (states agree to
+    float32 rounding); a pure speed setting. On a GPU the lander's step is bound by the
+    latency of its 240 sequential sweeps, and k sweeps per iteration cut its loop trips
+    k-fold at the price of a longer compile (docs/performance.md); on a CPU leave it 1."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -448,6 +454,12 @@ def validate(config: TrainConfig) -> None:
         not e.fuel_term or e.name.startswith("lunar"),
         "env.fuel_term",
         f"the fuel term needs a lunar world's engine powers; {e.name!r} has none (set false)",
+    )
+    _require(e.solver_unroll >= 1, "env.solver_unroll", f"must be >= 1, got {e.solver_unroll}")
+    _require(
+        e.solver_unroll == 1 or e.name.startswith("lunar"),
+        "env.solver_unroll",
+        f"only the lunar worlds have a Box2D solver to unroll; {e.name!r} has none (set 1)",
     )
 
     p = c.pilot

@@ -428,6 +428,8 @@ def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> 
     n_envs, n_steps = env_cfg.n_envs, ppo.rollout_steps
     batch, mb_size, n_mb = d.batch_size, ppo.minibatch_size, d.n_minibatches
     world, world_params = make_world(env_cfg.name)
+    if env_cfg.solver_unroll != 1:  # a static field: part of the compiled program
+        world_params = world_params.replace(sweep_unroll=env_cfg.solver_unroll)
     family = cp.world_family(env_cfg.name)
     if pilot is None:
         pilot = make_pilot(config, world, world_params)

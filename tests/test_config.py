@@ -103,6 +103,8 @@ def test_frozen():
         (["pilot.p_noise=1.5"], "pilot.p_noise"),
         (["env.name=moon"], "env.name"),
         (["env.name=drone_stabilizer"], "env.fuel_term"),  # no engine powers there
+        (["env.solver_unroll=0"], "env.solver_unroll"),
+        (["env.fuel_term=false", "env.name=affine", "env.solver_unroll=4"], "env.solver_unroll"),
         (["ppo=3"], "ppo"),  # a section set to a scalar
         (["ppo.gamma=1.5"], "ppo.gamma"),
         (["pilot.kind=clever"], "pilot.kind"),

@@ -268,3 +268,31 @@ def test_elapsed_steps_truncate_that_much_sooner(world_name):
     # a zero action survives 3 steps from a fresh start in every world; the third hits
     # the limit and is a truncation, not a termination
     assert flags == [(0.0, 0.0), (0.0, 0.0), (1.0, 0.0)]
+
+
+@pytest.mark.slow
+def test_solver_unroll_trains_the_same_copilot():
+    """env.solver_unroll reaches the lander's solver and changes no arithmetic: one
+    update (warm-up off, so the policy trains) of a tiny lunar run, rolled and unrolled."""
+    base = [
+        "env.name=lunar_lander_general",
+        "env.n_envs=2",
+        "ppo.rollout_steps=16",
+        "ppo.minibatch_size=16",
+        "ppo.warmup_steps=0",
+        "lagrange.start_step=0",
+        "pilot.source=scripted",
+        "total_steps=32",
+    ]
+    results = []
+    for unroll in (1, 3):
+        trainer = crppo.make_trainer(C.load(None, base + [f"env.solver_unroll={unroll}"]))
+        state, metrics = trainer.run_chunk(trainer.init(jax.random.PRNGKey(2)), 1)
+        results.append((state, metrics))
+    (rolled, m_rolled), (unrolled, m_unrolled) = results
+    assert float(m_rolled["residual_norm"][0]) > 0  # the policy acted and trained
+    np.testing.assert_allclose(
+        np.asarray(unrolled.env_state.obs), np.asarray(rolled.env_state.obs), atol=1e-4
+    )
+    for a, b in zip(_leaves(unrolled.copilot), _leaves(rolled.copilot), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
