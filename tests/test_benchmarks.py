@@ -244,6 +244,17 @@ def test_largest_fit_arithmetic():
     assert bench_memory.largest_fit(rows[:1], limit=10**9) is None  # one size: no line
 
 
+def test_lunar_constraint_parts_discounts_by_hand():
+    import lunar_constraint_parts as parts
+
+    rewards = np.array([[1.0, 1.0, 1.0, 5.0], [2.0, -4.0, 8.0, 8.0]])
+    alive = np.array([[True, True, True, False], [True, True, False, False]])
+    start, v_mean = parts.discounted(rewards, alive, 0.5)
+    # episode 0: to-go 1.75, 1.5, 1 (the step after its end counts 0); episode 1: 0, -4
+    np.testing.assert_allclose(start, [1.75, 0.0])
+    np.testing.assert_allclose(v_mean, [(1.75 + 1.5 + 1.0) / 3, (0.0 - 4.0) / 2])
+
+
 @pytest.mark.slow
 def test_lunar_constraint_parts_adds_up(tmp_path):
     out = tmp_path / "parts.json"
@@ -264,3 +275,5 @@ def test_lunar_constraint_parts_adds_up(tmp_path):
     assert rows[0]["residual_norm"] == 0.0 and rows[1]["residual_norm"] > 0.0
     assert rows[0]["J"] == pytest.approx(rows[0]["R_general"], abs=1e-4)
     assert rows[1]["J"] <= rows[1]["R_general"] + 1e-4  # the fuel term is never positive
+    for r in rows:  # the discounted columns are reported at the presets' gamma
+        assert r["gamma"] == 0.99 and math.isfinite(r["J_discounted"] + r["V_mean"])
