@@ -253,12 +253,12 @@ def run_sweep(
                 rate = steps_timed / seconds_timed if seconds_timed > 0 else None
                 print(_progress(names, per_run, total_steps, len(runs), rate), file=out, flush=True)
             finished = int(np.asarray(state.update)[0]) >= trainer.n_updates
-            if interrupted.raised or finished or chunks % first.log.checkpoint_every_chunks == 0:
-                path = save_checkpoint(state)
-                if interrupted.raised:
-                    print(f"saved {path}; continue with --resume", file=out, flush=True)
-                    exit_code = 130
-                    break
+            every = first.log.checkpoint_every_chunks
+            if train_lib.checkpoint_after_chunk(
+                save_checkpoint, state, interrupted, finished, chunks, every, out
+            ):
+                exit_code = 130
+                break
     except train_lib.TrainingStopped as err:
         print(f"error: {err}", file=sys.stderr, flush=True)
         exit_code = 3

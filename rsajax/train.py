@@ -227,6 +227,18 @@ class InterruptFlag:
             signal.signal(signal.SIGINT, self._previous)
 
 
+def checkpoint_after_chunk(save, state, interrupted: InterruptFlag, finished: bool,
+                           chunks: int, every: int, out) -> bool:  # fmt: skip
+    """After a chunk: `save(state)` if a checkpoint is due (a SIGINT, the last update, or
+    every `every` chunks). True when a SIGINT asks the driver to stop (it exits 130)."""
+    if interrupted.raised or finished or chunks % every == 0:
+        path = save(state)
+        if interrupted.raised:
+            print(f"saved {path}; continue with --resume", file=out, flush=True)
+            return True
+    return False
+
+
 def check_checkpoints(run_dir: Path, resume: bool) -> None:
     """Refuse (CheckpointError) a fresh start over RUN/checkpoints, or a resume without
     one, before anything is built or written."""
@@ -360,12 +372,12 @@ def run(
                 rate = steps_timed / seconds_timed if seconds_timed > 0 else None
                 print(format_progress(rows[-1], d.total_steps, rate), file=out, flush=True)
             finished = int(state.update) >= trainer.n_updates
-            if interrupted.raised or finished or chunks % config.log.checkpoint_every_chunks == 0:
-                path = save_checkpoint(state)
-                if interrupted.raised:
-                    print(f"saved {path}; continue with --resume", file=out, flush=True)
-                    exit_code = 130
-                    break
+            every = config.log.checkpoint_every_chunks
+            if checkpoint_after_chunk(
+                save_checkpoint, state, interrupted, finished, chunks, every, out
+            ):
+                exit_code = 130
+                break
     except TrainingStopped as err:
         print(f"error: {err}", file=sys.stderr, flush=True)
         exit_code = 3
