@@ -61,12 +61,11 @@ def _kernel_macs(tree) -> int:
 def _networks(config, pilot=None):
     """(world, pilot, a freshly initialised copilot, family) of a training config."""
     import jax
-    from rsajax.envs import make
 
     from rsajax import copilot as cp
     from rsajax import crppo
 
-    world, params = make(config.env.name)
+    world, params = crppo.make_config_world(config.env)
     if pilot is None:
         pilot = crppo.make_pilot(config, world, params)
     family = cp.world_family(config.env.name)

@@ -35,13 +35,12 @@ def make_rollout(config, pilot=None):
     no step is dead code): the sums of reward, value and log-probability."""
     import jax
     import jax.numpy as jnp
-    from rsajax.envs import make
 
     from rsajax import copilot as cp
     from rsajax import crppo, losses, pilots
     from rsajax.networks import gaussian_log_prob, gaussian_sample
 
-    world, params = make(config.env.name)
+    world, params = crppo.make_config_world(config.env)  # as the trainer steps it
     family = cp.world_family(config.env.name)
     if pilot is None:
         pilot = crppo.make_pilot(config, world, params)

@@ -53,6 +53,7 @@ __all__ = [
     "make_trainer",
     "make_train",
     "make_pilot",
+    "make_config_world",
     "fuel_term",
     "batched_autoreset_step",
     "any_across",
@@ -234,6 +235,15 @@ def _resolve_release(release_dir: str):
         f"pilot.release_dir: {release_dir!r} not found (tried {', '.join(map(str, candidates))});"
         " set pilot.source=scripted to train without the paper's release"
     )
+
+
+def make_config_world(env_cfg) -> tuple:
+    """(world, params) of an `EnvConfig`: the registered world with the config's
+    settings of its params applied (env.solver_unroll), as the trainer steps it."""
+    world, world_params = make_world(env_cfg.name)
+    if env_cfg.solver_unroll != 1:  # a static field: part of the compiled program
+        world_params = world_params.replace(sweep_unroll=env_cfg.solver_unroll)
+    return world, world_params
 
 
 def make_pilot(config: TrainConfig, world, world_params):
@@ -427,9 +437,7 @@ def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> 
     ppo, lag, env_cfg = config.ppo, config.lagrange, config.env
     n_envs, n_steps = env_cfg.n_envs, ppo.rollout_steps
     batch, mb_size, n_mb = d.batch_size, ppo.minibatch_size, d.n_minibatches
-    world, world_params = make_world(env_cfg.name)
-    if env_cfg.solver_unroll != 1:  # a static field: part of the compiled program
-        world_params = world_params.replace(sweep_unroll=env_cfg.solver_unroll)
+    world, world_params = make_config_world(env_cfg)
     family = cp.world_family(env_cfg.name)
     if pilot is None:
         pilot = make_pilot(config, world, world_params)

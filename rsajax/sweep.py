@@ -60,12 +60,11 @@ class SweepTrainer:
         import jax.numpy as jnp
 
         from rsajax import crppo, pilots
-        from rsajax.envs import make as make_world
 
         self.names = [name for name, _ in runs]
         self.configs = [config for _, config in runs]
         first = self.configs[0]
-        world, world_params = make_world(first.env.name)
+        world, world_params = crppo.make_config_world(first.env)
         # one pilot per distinct pilot section, shared by the runs that ask for it
         sections: list[dict] = []
         built = []

@@ -270,6 +270,14 @@ def test_elapsed_steps_truncate_that_much_sooner(world_name):
     assert flags == [(0.0, 0.0), (0.0, 0.0), (1.0, 0.0)]
 
 
+def test_config_world_carries_the_solver_unroll():
+    # the one place the trainer, the sweep and the rollout/ceiling benchmarks get their
+    # world from, so a benchmark with --set env.solver_unroll=k steps what training does
+    _, params = crppo.make_config_world(C.load(None, ["env.solver_unroll=3"]).env)
+    assert params.sweep_unroll == 3
+    assert crppo.make_config_world(C.load(None, []).env)[1].sweep_unroll == 1
+
+
 @pytest.mark.slow
 def test_solver_unroll_trains_the_same_copilot():
     """env.solver_unroll reaches the lander's solver and changes no arithmetic: one
