@@ -38,10 +38,11 @@ import benchlib
 
 
 def affine_twin(config):
-    """The same config on the affine world (no lunar fuel term, the affine expert)."""
+    """The same config on the affine world (no lunar fuel term, the affine expert; the
+    solver unroll is a lander setting, so the twin has none)."""
     import dataclasses
 
-    env = dataclasses.replace(config.env, name="affine", fuel_term=False)
+    env = dataclasses.replace(config.env, name="affine", fuel_term=False, solver_unroll=1)
     return dataclasses.replace(config, env=env)
 
 

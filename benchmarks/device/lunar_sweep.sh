@@ -6,7 +6,9 @@
 # Each run keeps the paper's update (32768 transitions, minibatch 256, 4 epochs: 3052
 # updates in 100M steps) but collects it as 512 envs x 64 steps instead of 32 x 1024,
 # so that the runs fill the card. UNROLL sets env.solver_unroll (same arithmetic; keep
-# it fixed over a run's calls, since a resume must have the same settings).
+# it fixed over a run's calls, since a resume must have the same settings). EXTRA adds
+# space-separated key=value overrides for every run, e.g. EXTRA="ppo.gamma=0.999"; like
+# UNROLL, keep it the same over a run's calls.
 # SIGINT at LIMIT seconds: the driver finishes its chunk and checkpoints; every run's
 # copilot is then exported from that checkpoint and the run folders, with the latest
 # checkpoint, come back as $NAME.tgz.
@@ -24,6 +26,8 @@ nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$OUT
 if [ ! -d "$RUN/checkpoints" ] && [ -d ".gpu/$NAME/checkpoints" ]; then
     mkdir -p runs && cp -r ".gpu/$NAME" "$RUN"
 fi
+extra=()
+for kv in ${EXTRA:-}; do extra+=(--set "$kv"); done
 resume=()
 if [ -d "$RUN/checkpoints" ]; then
     resume=(--resume) && echo "resuming $RUN"
@@ -36,7 +40,7 @@ timeout -s INT -k 60 "${LIMIT:-450}" python3 -m rsajax.sweep \
     --set env.n_envs=512 --set ppo.rollout_steps=64 --set env.stagger_start=true \
     --set env.solver_unroll="${UNROLL:-1}" \
     --set log.updates_per_chunk=25 --set log.checkpoint_every_chunks=4 \
-    --set log.tensorboard=false --set total_steps="${STEPS:-100000000}" \
+    --set log.tensorboard=false --set total_steps="${STEPS:-100000000}" "${extra[@]}" \
     > "$OUT/sweep.log" 2>&1
 echo "sweep rc=$?"
 tail -n 12 "$OUT/sweep.log"

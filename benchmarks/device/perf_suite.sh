@@ -31,7 +31,8 @@ if [ "${PART:-1}" = 1 ]; then
             --json "$R/lunar_unroll_$u.json" 2>&1 | tail -5
     done
     # the ceiling at the shape the GPU copilots train at (the paper's update, 512 x 64)
-    b bench_ceiling 190 --n-envs 512 --set ppo.rollout_steps=64 --repeats 2
+    b bench_ceiling 190 --n-envs 512 --set ppo.rollout_steps=64 --repeats 2 \
+        --set env.solver_unroll="${UNROLL:-1}"
     b bench_world_speed 120 --worlds lunar_lander,drone_reacher --n-envs 4096,32768 --min-length 100
 else
     # bench_original_pipeline needs torch and gymnasium, which the card's host lacks: its
