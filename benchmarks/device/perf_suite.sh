@@ -2,6 +2,8 @@
 # limit (run from the repository root through `device`, carrying .whl/gpu and .gpu):
 #   PART=1 bash benchmarks/device/perf_suite.sh   # solver unroll probe, ceiling, worlds
 #   PART=2 bash benchmarks/device/perf_suite.sh   # training, rollout, memory
+#   PART=3 UNROLL=8 bash benchmarks/device/perf_suite.sh   # the ceiling at solver unroll
+#       8, at the paper's update (512 x 64) and at the GPU shape (16384 x 64, mb 65536)
 # Every script is cut by `timeout` and writes its JSON after each row, so a cut keeps
 # what it measured. Nothing else may run on the card meanwhile: these are timings.
 # Sessions 4 and 5 ran everything in one call with 45-130 s per script, and compiling
@@ -34,6 +36,12 @@ if [ "${PART:-1}" = 1 ]; then
     b bench_ceiling 190 --n-envs 512 --set ppo.rollout_steps=64 --repeats 2 \
         --set env.solver_unroll="${UNROLL:-1}"
     b bench_world_speed 120 --worlds lunar_lander,drone_reacher --n-envs 4096,32768 --min-length 100
+elif [ "$PART" = 3 ]; then
+    b bench_ceiling 200 --n-envs 512 --set ppo.rollout_steps=64 --repeats 2 \
+        --set env.solver_unroll="${UNROLL:-8}"
+    mv "$R/bench_ceiling.json" "$R/ceiling_512.json"; mv "$R/bench_ceiling.md" "$R/ceiling_512.md"
+    b bench_ceiling 200 --n-envs 16384 --set ppo.rollout_steps=64 \
+        --set ppo.minibatch_size=65536 --repeats 2 --set env.solver_unroll="${UNROLL:-8}"
 else
     # bench_original_pipeline needs torch and gymnasium, which the card's host lacks: its
     # ratio is measured on the CPU (docs/performance.md)
