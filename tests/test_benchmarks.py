@@ -155,6 +155,23 @@ def test_fit_minibatch():
     assert benchlib.fit_minibatch(100, 256) == 100
 
 
+def test_ceiling_twin_of_an_unrolled_lander_is_a_valid_config():
+    """The solver unroll is a lander setting (refused on other worlds), so the affine
+    twin of a preset trained with it must drop it rather than carry an invalid config."""
+    import bench_ceiling
+    import bench_train_speed
+
+    from rsajax import config as config_lib
+
+    unrolled = ["env.solver_unroll=8"]
+    preset = bench_train_speed.bench_config("configs/lunar_default.yaml", 8, unrolled)
+    assert preset.env.solver_unroll == 8
+    twin = bench_ceiling.affine_twin(preset)
+    assert (twin.env.name, twin.env.solver_unroll, twin.env.fuel_term) == ("affine", 1, False)
+    config_lib.validate(twin)  # raises on an invalid config
+    assert twin.ppo == preset.ppo and twin.env.n_envs == preset.env.n_envs
+
+
 @pytest.mark.slow
 def test_ceiling_writes_fractions(tmp_path):
     """On the affine preset the 'preset' and its affine twin are the same computation,
