@@ -37,11 +37,14 @@ if [ "${PART:-1}" = 1 ]; then
         --set env.solver_unroll="${UNROLL:-1}"
     b bench_world_speed 120 --worlds lunar_lander,drone_reacher --n-envs 4096,32768 --min-length 100
 elif [ "$PART" = 3 ]; then
-    b bench_ceiling 200 --n-envs 512 --set ppo.rollout_steps=64 --repeats 2 \
-        --set env.solver_unroll="${UNROLL:-8}"
-    mv "$R/bench_ceiling.json" "$R/ceiling_512.json"; mv "$R/bench_ceiling.md" "$R/ceiling_512.md"
-    b bench_ceiling 200 --n-envs 16384 --set ppo.rollout_steps=64 \
-        --set ppo.minibatch_size=65536 --repeats 2 --set env.solver_unroll="${UNROLL:-8}"
+    # CEILING_ENVS picks the shapes (default both): 512 is the paper's update as the GPU
+    # copilots collect it, 16384 the GPU shape (64 steps, minibatch 65536)
+    for n in ${CEILING_ENVS:-512 16384}; do
+        mb=$(( n == 512 ? 256 : 65536 ))
+        b bench_ceiling 200 --n-envs "$n" --set ppo.rollout_steps=64 --repeats 2 \
+            --set ppo.minibatch_size=$mb --set env.solver_unroll="${UNROLL:-8}"
+        for f in json md log; do mv "$R/bench_ceiling.$f" "$R/ceiling_$n.$f"; done
+    done
 else
     # bench_original_pipeline needs torch and gymnasium, which the card's host lacks: its
     # ratio is measured on the CPU (docs/performance.md)
