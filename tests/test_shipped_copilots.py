@@ -84,3 +84,20 @@ def test_lunar_laggy_copilot_helps_the_laggy_pilot_as_the_papers_does(tmp_path):
     crashes = round(laggy["crash_rate"] * n)
     assert p_at_least(successes, n, 0.413) < 1e-2, laggy
     assert 1.0 - p_at_least(crashes + 1, n, 0.555) < 1e-3, laggy  # P(X <= crashes)
+
+
+@pytest.mark.slow
+def test_lunar_noisy_gamma999_copilot_lands_the_noisy_pilot_as_reported(tmp_path):
+    """docs/results.md: with the noisy pilot 0.798 success / 0.091 crash (seed 0) on 1000
+    episodes, against targets of >= 0.75 / <= 0.08. On 200 fresh episodes: too few
+    successes for 0.75, or too many crashes for 0.12, at the 0.1% level fail (alone the
+    noisy pilot succeeds 0.237 and crashes 0.759; the gamma 0.99 copilot: 0.503 / 0.129)."""
+    model = REPO / "models" / "copilots" / "lunar_noisy_gamma999.npz"
+    if not RELEASE.is_dir():
+        pytest.skip(f"{RELEASE} (the release's expert) is not here")
+    n = 200
+    noisy = _scores(tmp_path, model, "noisy", n, env="lunar_lander")
+    successes = round(noisy["success_rate"] * n)
+    crashes = round(noisy["crash_rate"] * n)
+    assert 1.0 - p_at_least(successes + 1, n, 0.75) > 1e-3, noisy  # P(X <= successes)
+    assert p_at_least(crashes, n, 0.12) > 1e-3, noisy
