@@ -37,6 +37,15 @@ def _scores(tmp_path, model, pilot, n, env="drone_reacher_paper", extra=()):
     return json.loads(out.read_text())
 
 
+def _lunar_counts(tmp_path, name, pilot, n):
+    """(scores, successes, crashes) of models/copilots/<name> with `pilot` on n fresh
+    lunar_lander episodes; skips where the release's expert (the pilot's base) is absent."""
+    if not RELEASE.is_dir():
+        pytest.skip(f"{RELEASE} (the release's expert) is not here")
+    summary = _scores(tmp_path, REPO / "models" / "copilots" / name, pilot, n, env="lunar_lander")
+    return summary, round(summary["success_rate"] * n), round(summary["crash_rate"] * n)
+
+
 @pytest.mark.slow
 def test_held_out_people_do_not_crash_with_the_half_trained_copilot(tmp_path):
     model = REPO / "models" / "copilots" / "drone_imitation_bc0-5.npz"
@@ -75,13 +84,8 @@ def test_lunar_laggy_copilot_helps_the_laggy_pilot_as_the_papers_does(tmp_path):
     episodes the copilot must beat the pilot alone significantly: a copilot no better
     than no copilot fails (crash at the 0.1% level, success at 1%); the shipped one
     fails by chance with probability about 0.1% each."""
-    model = REPO / "models" / "copilots" / "lunar_laggy.npz"
-    if not RELEASE.is_dir():
-        pytest.skip(f"{RELEASE} (the release's expert) is not here")
     n = 200
-    laggy = _scores(tmp_path, model, "laggy", n, env="lunar_lander")
-    successes = round(laggy["success_rate"] * n)
-    crashes = round(laggy["crash_rate"] * n)
+    laggy, successes, crashes = _lunar_counts(tmp_path, "lunar_laggy.npz", "laggy", n)
     assert p_at_least(successes, n, 0.413) < 1e-2, laggy
     assert 1.0 - p_at_least(crashes + 1, n, 0.555) < 1e-3, laggy  # P(X <= crashes)
 
@@ -92,12 +96,7 @@ def test_lunar_noisy_gamma999_copilot_lands_the_noisy_pilot_as_reported(tmp_path
     episodes, against targets of >= 0.75 / <= 0.08. On 200 fresh episodes: too few
     successes for 0.75, or too many crashes for 0.12, at the 0.1% level fail (alone the
     noisy pilot succeeds 0.237 and crashes 0.759; the gamma 0.99 copilot: 0.503 / 0.129)."""
-    model = REPO / "models" / "copilots" / "lunar_noisy_gamma999.npz"
-    if not RELEASE.is_dir():
-        pytest.skip(f"{RELEASE} (the release's expert) is not here")
     n = 200
-    noisy = _scores(tmp_path, model, "noisy", n, env="lunar_lander")
-    successes = round(noisy["success_rate"] * n)
-    crashes = round(noisy["crash_rate"] * n)
+    noisy, successes, crashes = _lunar_counts(tmp_path, "lunar_noisy_gamma999.npz", "noisy", n)
     assert 1.0 - p_at_least(successes + 1, n, 0.75) > 1e-3, noisy  # P(X <= successes)
     assert p_at_least(crashes, n, 0.12) > 1e-3, noisy
