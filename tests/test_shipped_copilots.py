@@ -25,6 +25,11 @@ def p_at_least(k: int, n: int, p: float) -> float:
     return sum(math.comb(n, i) * p**i * (1 - p) ** (n - i) for i in range(k, n + 1))
 
 
+def p_at_most(k: int, n: int, p: float) -> float:
+    """P(X <= k) for X ~ Binomial(n, p)."""
+    return 1.0 - p_at_least(k + 1, n, p)
+
+
 def _scores(tmp_path, model, pilot, n, env="drone_reacher_paper", extra=()):
     """Scores of `model` with `pilot` on n fresh episodes (rsajax.evaluate's JSON)."""
     out = tmp_path / f"{pilot}.json"
@@ -73,8 +78,7 @@ def test_drone_imitation_copilot_meets_both_drone_targets(tmp_path):
     noisy = _scores(tmp_path, model, "noisy", n)
     successes = round(noisy["success_rate"] * n)
     # P(X <= successes) under success = 0.85: too few successes fail the test
-    p_at_most = 1.0 - p_at_least(successes + 1, n, 0.85)
-    assert p_at_most > 1e-3, noisy
+    assert p_at_most(successes, n, 0.85) > 1e-3, noisy
 
 
 @pytest.mark.slow
@@ -87,7 +91,7 @@ def test_lunar_laggy_copilot_helps_the_laggy_pilot_as_the_papers_does(tmp_path):
     n = 200
     laggy, successes, crashes = _lunar_counts(tmp_path, "lunar_laggy.npz", "laggy", n)
     assert p_at_least(successes, n, 0.413) < 1e-2, laggy
-    assert 1.0 - p_at_least(crashes + 1, n, 0.555) < 1e-3, laggy  # P(X <= crashes)
+    assert p_at_most(crashes, n, 0.555) < 1e-3, laggy
 
 
 @pytest.mark.slow
@@ -98,5 +102,5 @@ def test_lunar_noisy_gamma999_copilot_lands_the_noisy_pilot_as_reported(tmp_path
     noisy pilot succeeds 0.237 and crashes 0.759; the gamma 0.99 copilot: 0.503 / 0.129)."""
     n = 200
     noisy, successes, crashes = _lunar_counts(tmp_path, "lunar_noisy_gamma999.npz", "noisy", n)
-    assert 1.0 - p_at_least(successes + 1, n, 0.75) > 1e-3, noisy  # P(X <= successes)
+    assert p_at_most(successes, n, 0.75) > 1e-3, noisy
     assert p_at_least(crashes, n, 0.12) > 1e-3, noisy
