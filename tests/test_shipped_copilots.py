@@ -95,12 +95,22 @@ def test_lunar_laggy_copilot_helps_the_laggy_pilot_as_the_papers_does(tmp_path):
 
 
 @pytest.mark.slow
-def test_lunar_noisy_gamma999_copilot_lands_the_noisy_pilot_as_reported(tmp_path):
-    """docs/results.md: with the noisy pilot 0.798 success / 0.091 crash (seed 0) on 1000
-    episodes, against targets of >= 0.75 / <= 0.08. On 200 fresh episodes: too few
-    successes for 0.75, or too many crashes for 0.12, at the 0.1% level fail (alone the
-    noisy pilot succeeds 0.237 and crashes 0.759; the gamma 0.99 copilot: 0.503 / 0.129)."""
+@pytest.mark.parametrize(
+    "name",
+    [
+        # the run's checkpoint at 73.7M: 0.798 / 0.091 (seed 0), 0.815 / 0.100 (seed 1)
+        "lunar_noisy_gamma999.npz",
+        # its best-feasible copilot (69.6M): 0.819 / 0.078 (seed 0), 0.846 / 0.072 (seed 1)
+        "lunar_noisy_gamma999_best.npz",
+    ],
+)
+def test_lunar_noisy_gamma999_copilot_lands_the_noisy_pilot_as_reported(tmp_path, name):
+    """docs/results.md: with the noisy pilot about 0.8 success and 0.07-0.10 crash on 1000
+    episodes per seed, against targets of >= 0.75 / <= 0.08. On 200 fresh episodes: too
+    few successes for 0.75, or too many crashes for 0.12, at the 0.1% level fail (alone
+    the noisy pilot succeeds 0.237 and crashes 0.759; the gamma 0.99 copilot: 0.503 /
+    0.129)."""
     n = 200
-    noisy, successes, crashes = _lunar_counts(tmp_path, "lunar_noisy_gamma999.npz", "noisy", n)
+    noisy, successes, crashes = _lunar_counts(tmp_path, name, "noisy", n)
     assert p_at_most(successes, n, 0.75) > 1e-3, noisy
     assert p_at_least(crashes, n, 0.12) > 1e-3, noisy
