@@ -20,6 +20,7 @@ anything but the keys a resumed run may change (total_steps, log.*, n_devices).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -73,8 +74,13 @@ def versions() -> dict[str, str]:
     return out
 
 
+@functools.cache
 def git_commit() -> str | None:
-    """HEAD of the repository this package runs from, '+dirty' if it has changes; or None."""
+    """HEAD of the repository this package runs from, '+dirty' if it has changes; or None.
+
+    Read once per process: the drivers (rsajax.train, rsajax.sweep) call it when they
+    start, so every checkpoint and export of a run records the code the process loaded,
+    even if the checkout moves on while a long run trains."""
     root = Path(__file__).resolve().parents[1]
     try:
         head = subprocess.run(

@@ -156,6 +156,7 @@ def run_sweep(
     run_dir = Path(run_dir)
     ckpt_dir = run_dir / "checkpoints"
     train_lib.check_checkpoints(run_dir, resume)
+    ckpt.git_commit()  # the commit of the code loaded now is what the runs record
     run_dir.mkdir(parents=True, exist_ok=True)
     names = [name for name, _ in runs]
     configs = [config for _, config in runs]

@@ -292,6 +292,7 @@ def run(
     ckpt_dir = run_dir / "checkpoints"
     metrics_path = run_dir / "metrics.jsonl"
     check_checkpoints(run_dir, resume)
+    ckpt.git_commit()  # the commit of the code loaded now is what the run records
 
     # an unwritable run folder fails here, before anything is compiled (OSError -> exit 5)
     run_dir.mkdir(parents=True, exist_ok=True)

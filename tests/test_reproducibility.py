@@ -86,6 +86,18 @@ def test_checkpoints_record_versions_and_commit(tmp_path):
     assert C.load(tmp_path / "r" / "config.yaml") == C.load(last / "config.yaml")
 
 
+def test_commit_is_read_once_so_a_run_records_the_code_it_loaded(monkeypatch):
+    first = ckpt.git_commit()
+
+    def moved_on(*args, **kwargs):
+        raise AssertionError("git was asked again after the process had read its commit")
+
+    # a checkout that changes (or loses git) during a long run must not change what its
+    # later checkpoints and exports record
+    monkeypatch.setattr(subprocess, "run", moved_on)
+    assert ckpt.git_commit() == first
+
+
 @pytest.mark.slow
 def test_affine_preset_twice_as_processes(tmp_path):
     """`configs/affine_test.yaml` (32 envs x 128 steps), 2 updates, in two processes."""
