@@ -15,9 +15,9 @@ ppo:
   minibatch_size: 256
   epochs: 4
   # gamma stays the spec's 0.99 (the default). With it this preset settles on a hover;
-  # `--set ppo.gamma=0.999` trained the shipped lunar_noisy_gamma999.npz and
-  # lunar_noisy_gamma999_best.npz, which land (docs/training.md, "Gamma 0.999 to 73.7M
-  # steps").
+  # `--set ppo.gamma=0.999` trained the shipped lunar_noisy_gamma999*.npz copilots,
+  # which land and meet the noisy copilot's targets (docs/training.md, "Six noisy seeds
+  # at gamma 0.999").
   warmup_steps: 100000
 lagrange:
   method: lagrangian

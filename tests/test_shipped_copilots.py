@@ -98,19 +98,22 @@ def test_lunar_laggy_copilot_helps_the_laggy_pilot_as_the_papers_does(tmp_path):
 @pytest.mark.parametrize(
     "name",
     [
-        # the run's checkpoint at 73.7M: 0.798 / 0.091 (seed 0), 0.815 / 0.100 (seed 1)
+        # seed 5 of the GPU sweep (64.7M): 0.888 / 0.054 (seed 0), 0.899 / 0.057 (seed 1)
+        "lunar_noisy_gamma999_s5.npz",
+        # the CPU run's final copilot (100M): 0.817 / 0.071 (seed 0), 0.839 / 0.074 (seed 1)
         "lunar_noisy_gamma999.npz",
         # its best-feasible copilot (69.6M): 0.819 / 0.078 (seed 0), 0.846 / 0.072 (seed 1)
         "lunar_noisy_gamma999_best.npz",
     ],
 )
-def test_lunar_noisy_gamma999_copilot_lands_the_noisy_pilot_as_reported(tmp_path, name):
-    """docs/results.md: with the noisy pilot about 0.8 success and 0.07-0.10 crash on 1000
-    episodes per seed, against targets of >= 0.75 / <= 0.08. On 200 fresh episodes: too
-    few successes for 0.75, or too many crashes for 0.12, at the 0.1% level fail (alone
-    the noisy pilot succeeds 0.237 and crashes 0.759; the gamma 0.99 copilot: 0.503 /
-    0.129)."""
+def test_lunar_noisy_gamma999_copilot_meets_the_noisy_pilot_targets(tmp_path, name):
+    """docs/results.md: with the noisy pilot 0.82-0.90 success and 0.054-0.078 crash on
+    1000 episodes per seed, against the issue's targets of >= 0.75 / <= 0.08. On 200
+    fresh episodes: too few successes for 0.75, or too many crashes for 0.08, at the 0.1%
+    level fail (alone the noisy pilot succeeds 0.237 and crashes 0.759; the gamma 0.99
+    copilot: 0.503 / 0.129). 200 episodes cannot tell 0.07 from 0.08; a copilot that
+    crashes 0.16 fails two times in three, one at 0.057 about once in a million."""
     n = 200
     noisy, successes, crashes = _lunar_counts(tmp_path, name, "noisy", n)
     assert p_at_most(successes, n, 0.75) > 1e-3, noisy
-    assert p_at_least(crashes, n, 0.12) > 1e-3, noisy
+    assert p_at_least(crashes, n, 0.08) > 1e-3, noisy

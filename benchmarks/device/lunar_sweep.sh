@@ -14,8 +14,9 @@
 # checkpoint, come back as $NAME.tgz.
 # Resume: the run folder lives in runs/$NAME (ignored by git, so it stays on a warm
 # machine between calls) and a call that finds its checkpoints continues it. On a
-# fresh machine, unpack a returned $NAME.tgz into .gpu/ (carried) first: the call
-# moves .gpu/$NAME to runs/$NAME and resumes.
+# fresh machine, put a returned $NAME.tgz (or its unpacked folder) in .gpu/ (carried)
+# first: the call unpacks .gpu/$NAME.tgz or copies .gpu/$NAME to runs/$NAME and resumes.
+# The packed form keeps the carry small (64 MiB a call, .whl/gpu included).
 NAME=${NAME:-lunar_3x3}
 SWEEP=${SWEEP:-configs/sweep_lunar_3x3.yaml}
 RUN="runs/$NAME"
@@ -23,7 +24,9 @@ source benchmarks/device/setup.sh > "$OUT/setup.log" 2>&1
 cat "$OUT/setup.log"
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxc JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$OUT/gpu.csv"
-if [ ! -d "$RUN/checkpoints" ] && [ -d ".gpu/$NAME/checkpoints" ]; then
+if [ ! -d "$RUN/checkpoints" ] && [ -f ".gpu/$NAME.tgz" ]; then
+    mkdir -p runs && tar xzf ".gpu/$NAME.tgz" -C runs
+elif [ ! -d "$RUN/checkpoints" ] && [ -d ".gpu/$NAME/checkpoints" ]; then
     mkdir -p runs && cp -r ".gpu/$NAME" "$RUN"
 fi
 extra=()
