@@ -31,8 +31,11 @@ def _flops(fn, *args) -> float:
 def count() -> dict:
     x = jnp.float32(0.3)
     v = (x, x)
+    k = (x,) * 6
     joint_consts = dict(
-        ra=v, rb=v, k=(x,) * 6, limit_state=jnp.int32(1), speed=x, motor_mass=x
+        ra=v, rb=v, k=k, limit_state=jnp.int32(1), speed=x, motor_mass=x,
+        # formed once per step, outside the sweeps (physics._joint_consts)
+        k_factors=physics._solve33_factors(k), k_det22=physics._solve22_det(x, x, x),
     )  # fmt: skip
     joint = _flops(
         lambda *a: physics._s_joint_velocity(*a, block=False),

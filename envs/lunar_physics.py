@@ -532,17 +532,31 @@ def _s_where(c, a, b):
     return tuple(jnp.where(c, x, y) for x, y in zip(a, b, strict=True))
 
 
-def _s_solve22(k11, k12, k22, b):
-    det = _safe_div(1.0, k11 * k22 - k12 * k12)
+def _solve22_det(k11, k12, k22):
+    """1 / det of the symmetric 2x2 (0 if singular), as b2Mat22::Solve forms it."""
+    return _safe_div(1.0, k11 * k22 - k12 * k12)
+
+
+def _s_solve22(k11, k12, k22, b, det=None):
+    """b2Mat22::Solve; `det` = `_solve22_det(k11, k12, k22)` when already known."""
+    det = _solve22_det(k11, k12, k22) if det is None else det
     return (det * (k22 * b[0] - k12 * b[1]), det * (k11 * b[1] - k12 * b[0]))
 
 
-def _s_solve33(k, b):
-    """Box2D's b2Mat33::Solve33 for the symmetric k = (k11, k12, k13, k22, k23, k33)."""
+def _solve33_factors(k):
+    """The parts of Solve33 that depend on k alone: ey x ez and 1 / det."""
     k11, k12, k13, k22, k23, k33 = k
     # columns ex, ey, ez; det = ex . (ey x ez)
     c1 = (k22 * k33 - k23 * k23, k23 * k13 - k12 * k33, k12 * k23 - k22 * k13)  # ey x ez
     det = _safe_div(1.0, k11 * c1[0] + k12 * c1[1] + k13 * c1[2])
+    return c1, det
+
+
+def _s_solve33(k, b, factors=None):
+    """Box2D's b2Mat33::Solve33 for the symmetric k = (k11, k12, k13, k22, k23, k33);
+    `factors` = `_solve33_factors(k)` when already known."""
+    k11, k12, k13, k22, k23, k33 = k
+    c1, det = _solve33_factors(k) if factors is None else factors
     b0, b1, b2 = b
     x = det * (b0 * c1[0] + b1 * c1[1] + b2 * c1[2])
     # b x ez, ey x b
@@ -554,67 +568,102 @@ def _s_solve33(k, b):
 
 
 def _joint_consts(jc, j):
-    """Scalars of joint j from `_joints_init`'s dict (done once, outside the sweeps)."""
+    """Scalars of joint j from `_joints_init`'s dict (done once, outside the sweeps).
+
+    The effective mass k is the same in every sweep of a step, so the parts of its
+    solves that depend on k alone are formed here, once, by the same operations Box2D
+    repeats in each sweep (bit-identical, and a third fewer operations per sweep)."""
+    k = tuple(x[j] for x in jc["k"])
     return dict(
         ra=(jc["ra"][j][0], jc["ra"][j][1]),
         rb=(jc["rb"][j][0], jc["rb"][j][1]),
-        k=tuple(x[j] for x in jc["k"]),
+        k=k,
+        k_factors=_solve33_factors(k),
+        k_det22=_solve22_det(k[0], k[1], k[3]),
         limit_state=jc["limit_state"][j],
         speed=jc["speed"][j],
         motor_mass=jc["motor_mass"][j],
     )
 
 
-def _s_joint_velocity(va, wa, vb, wb, impulse, motor, c, ma, ia, mb, ib, max_motor, *, block):
+def _inline(fn, *args):
+    return fn(*args)
+
+
+def _s_joint_velocity(
+    va, wa, vb, wb, impulse, motor, c, ma, ia, mb, ib, max_motor, *, block, segment=_inline
+):
     """One revolute joint on scalars: motor, then limit (3x3 with the point) or point.
 
     va, vb (x, y); wa, wb []; impulse (x, y, z) (point x, y and limit); motor [].
-    Returns the same quantities updated."""
-    ra, rb, k = c["ra"], c["rb"], c["k"]
+    `segment(fn, *args)` runs each stage (`_segment` on CPU: its results are formed once,
+    not recomputed inside each consumer's fusion). Returns the same quantities updated."""
     if block:
-        # Motor and point solved together (3x3), the motor impulse clamped to its
-        # budget and the point re-solved with it fixed (see LunarParams.block_motor).
-        cdot1 = _s_relative_velocity(va, wa, ra, vb, wb, rb)
-        x, y, z = _s_solve33(k, (cdot1[0], cdot1[1], wb - wa - c["speed"]))
-        new = jnp.clip(motor - z, -max_motor, max_motor)
-        dz = new - motor
-        reduced = _s_solve22(k[0], k[1], k[3], (-cdot1[0] - dz * k[2], -cdot1[1] - dz * k[4]))
-        free = jnp.abs(motor - z) <= max_motor
-        pxy = _s_where(free, (-x, -y), reduced)
-        motor = new
-        impulse = (impulse[0] + pxy[0], impulse[1] + pxy[1], impulse[2])
-        va = _s_axpy(va, -ma, pxy)
-        wa = wa - ia * (_s_cross(ra, pxy) + dz)
-        vb = _s_axpy(vb, mb, pxy)
-        wb = wb + ib * (_s_cross(rb, pxy) + dz)
+        va, wa, vb, wb, impulse, motor = segment(
+            _s_joint_block_motor, va, wa, vb, wb, impulse, motor, c, ma, ia, mb, ib, max_motor
+        )
     else:
-        # motor (b2RevoluteJoint: angular only, torque budget dt * maxMotorTorque)
-        cdot = wb - wa - c["speed"]
-        new = jnp.clip(motor - c["motor_mass"] * cdot, -max_motor, max_motor)
-        imp = new - motor
-        motor = new
-        wa = wa - ia * imp
-        wb = wb + ib * imp
-    # limit + point
+        wa, wb, motor = segment(_s_joint_motor, wa, wb, motor, c, ia, ib, max_motor)
+    d = segment(_s_joint_point_limit, va, wa, vb, wb, impulse[2], c)
+    return segment(_s_joint_apply, va, wa, vb, wb, impulse, motor, d, c, ma, ia, mb, ib)
+
+
+def _s_joint_block_motor(va, wa, vb, wb, impulse, motor, c, ma, ia, mb, ib, max_motor):
+    # Motor and point solved together (3x3), the motor impulse clamped to its budget
+    # and the point re-solved with it fixed (see LunarParams.block_motor).
+    ra, rb, k = c["ra"], c["rb"], c["k"]
+    cdot1 = _s_relative_velocity(va, wa, ra, vb, wb, rb)
+    x, y, z = _s_solve33(k, (cdot1[0], cdot1[1], wb - wa - c["speed"]), c["k_factors"])
+    new = jnp.clip(motor - z, -max_motor, max_motor)
+    dz = new - motor
+    reduced = _s_solve22(
+        k[0], k[1], k[3], (-cdot1[0] - dz * k[2], -cdot1[1] - dz * k[4]), c["k_det22"]
+    )
+    free = jnp.abs(motor - z) <= max_motor
+    pxy = _s_where(free, (-x, -y), reduced)
+    impulse = (impulse[0] + pxy[0], impulse[1] + pxy[1], impulse[2])
+    va = _s_axpy(va, -ma, pxy)
+    wa = wa - ia * (_s_cross(ra, pxy) + dz)
+    vb = _s_axpy(vb, mb, pxy)
+    wb = wb + ib * (_s_cross(rb, pxy) + dz)
+    return va, wa, vb, wb, impulse, new
+
+
+def _s_joint_motor(wa, wb, motor, c, ia, ib, max_motor):
+    # b2RevoluteJoint's motor: angular only, torque budget dt * maxMotorTorque
+    cdot = wb - wa - c["speed"]
+    new = jnp.clip(motor - c["motor_mass"] * cdot, -max_motor, max_motor)
+    imp = new - motor
+    return wa - ia * imp, wb + ib * imp, new
+
+
+def _s_joint_point_limit(va, wa, vb, wb, iz, c):
+    """The impulse change (x, y, z) of the point and limit constraint; iz the limit's
+    accumulated impulse."""
+    ra, rb, k = c["ra"], c["rb"], c["k"]
     cdot1 = _s_relative_velocity(va, wa, ra, vb, wb, rb)
     cdot2 = wb - wa
-    x, y, z = _s_solve33(k, (cdot1[0], cdot1[1], cdot2))
+    x, y, z = _s_solve33(k, (cdot1[0], cdot1[1], cdot2), c["k_factors"])
     full = (-x, -y, -z)
-    iz = impulse[2]
     new_z = iz + full[2]
     state = c["limit_state"]
     clamp = jnp.where(state == LIMIT_LOWER, new_z < 0.0, new_z > 0.0)
-    reduced = _s_solve22(k[0], k[1], k[3], (-cdot1[0] + iz * k[2], -cdot1[1] + iz * k[4]))
+    reduced = _s_solve22(
+        k[0], k[1], k[3], (-cdot1[0] + iz * k[2], -cdot1[1] + iz * k[4]), c["k_det22"]
+    )
     lim = _s_where(clamp, (reduced[0], reduced[1], -iz), full)
-    pt = _s_solve22(k[0], k[1], k[3], (-cdot1[0], -cdot1[1]))
+    pt = _s_solve22(k[0], k[1], k[3], (-cdot1[0], -cdot1[1]), c["k_det22"])
     zero = jnp.zeros_like(pt[0])
-    d = _s_where(state != LIMIT_INACTIVE, lim, (pt[0], pt[1], zero))
+    return _s_where(state != LIMIT_INACTIVE, lim, (pt[0], pt[1], zero))
+
+
+def _s_joint_apply(va, wa, vb, wb, impulse, motor, d, c, ma, ia, mb, ib):
     impulse = (impulse[0] + d[0], impulse[1] + d[1], impulse[2] + d[2])
     p = (d[0], d[1])
     va = _s_axpy(va, -ma, p)
-    wa = wa - ia * (_s_cross(ra, p) + d[2])
+    wa = wa - ia * (_s_cross(c["ra"], p) + d[2])
     vb = _s_axpy(vb, mb, p)
-    wb = wb + ib * (_s_cross(rb, p) + d[2])
+    wb = wb + ib * (_s_cross(c["rb"], p) + d[2])
     return va, wa, vb, wb, impulse, motor
 
 
@@ -746,10 +795,9 @@ def _velocity_sweeps(vel, w, impulse, motor_impulse, jc, max_motor, n_joint_only
         legs_v, legs_w = [vb0, vb1], [wb0, wb1]
         jimp, motor = list(jimp), list(motor)
         for j in (1, 0):  # Box2D's island order: the joint of leg 1 first
-            va, wa, legs_v[j], legs_w[j], jimp[j], motor[j] = _segment(
-                i, functools.partial(_s_joint_velocity, block=block),
+            va, wa, legs_v[j], legs_w[j], jimp[j], motor[j] = _s_joint_velocity(
                 va, wa, legs_v[j], legs_w[j], jimp[j], motor[j], joints[j],
-                ma, ia, mb, ib, max_motor,
+                ma, ia, mb, ib, max_motor, block=block, segment=functools.partial(_segment, i),
             )  # fmt: skip
         return (va, wa, legs_v[0], legs_w[0], legs_v[1], legs_w[1]), tuple(jimp), tuple(motor)
 
