@@ -19,6 +19,7 @@ The pilot and world are the config's (`crppo.make_pilot`), the copilot a fresh o
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 import time
 
@@ -60,8 +61,10 @@ def make_rollout(config, pilot=None):
         pilot_action, pilot_state = pilot.act(pilot.params, pilot_state, env_state.obs, k_pact)
         return copilot, env_state, pilot_state, pilot_action.astype(jnp.float32)
 
-    def one_step(carry, key):
-        copilot, env_state, pilot_state, pilot_action = carry
+    pool_size = config.env.reset_pool
+
+    def one_step(carry, key, pool=None):
+        (copilot, env_state, pilot_state, pilot_action), pool_used = carry
         k_res, k_pilot, k_reset, k_trunc = jax.random.split(key, 4)
         obs = env_state.obs
         mean, log_std = cp.policy_dist(copilot, obs, pilot_action)
@@ -70,7 +73,12 @@ def make_rollout(config, pilot=None):
         value = cp.value(copilot, obs, pilot_action)
         residual = jnp.clip(raw, -cp.RESIDUAL_LIMIT, cp.RESIDUAL_LIMIT)
         applied = cp.apply_residual(pilot_action, residual)
-        stepped = crppo.batched_autoreset_step(world, env_state, applied, params)
+        if pool_size:  # env.reset_pool, as the trainer's rollout does it
+            stepped, pool_used = crppo.pooled_autoreset_step(
+                world, env_state, applied, params, pool, pool_used
+            )
+        else:
+            stepped = crppo.batched_autoreset_step(world, env_state, applied, params)
         reward = stepped.reward
         if fuel:
             reward = reward + crppo.fuel_term(applied, pilot_action)
@@ -92,10 +100,19 @@ def make_rollout(config, pilot=None):
             jnp.sum(log_prob),
             jnp.sum(losses.safe_norm(residual)),
         )
-        return (copilot, stepped, pilot_state, next_action.astype(jnp.float32)), out
+        return ((copilot, stepped, pilot_state, next_action.astype(jnp.float32)), pool_used), out
 
     def run(carry, key, length: int):
-        carry, sums = jax.lax.scan(one_step, carry, jax.random.split(key, length))
+        pool = None
+        if pool_size:  # made per call, as the trainer makes one per rollout
+            key, k_pool = jax.random.split(key)
+            pool = crppo.make_reset_pool(world, params, k_pool, pool_size)
+        carry, sums = jax.lax.scan(
+            functools.partial(one_step, pool=pool),
+            (carry, jnp.zeros((), jnp.int32)),
+            jax.random.split(key, length),
+        )
+        carry = carry[0]
         names = ("reward", "value", "log_prob", "residual_norm")
         return carry, {k: jnp.sum(v) for k, v in zip(names, sums, strict=True)}
 

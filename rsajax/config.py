@@ -73,6 +73,16 @@ class EnvConfig:
     float32 rounding); a pure speed setting. On a GPU the lander's step is bound by the
     latency of its 240 sequential sweeps, and k sweeps per iteration cut its loop trips
     k-fold at the price of a longer compile (docs/performance.md); on a CPU leave it 1."""
+    reset_pool: int = 0
+    """Fresh env states made ahead, per rollout (0: off). With P > 0 each rollout first
+    resets P envs at once on fresh keys, and an env that finishes during the rollout
+    takes the next unused one (each is used once; if the pool runs out, the step resets
+    the rest itself). The fresh states have the same distribution as without a pool,
+    but they are drawn from other keys, so a run is not bit-identical to one without.
+    A pure speed setting: the lander's reset costs a physics step, which without a pool
+    the batch pays in every step where any env finished (nearly every step with
+    hundreds of envs); with a pool it pays once per rollout. Size it at about the
+    episodes a rollout ends (n_envs * rollout_steps / mean episode length)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -456,6 +466,7 @@ def validate(config: TrainConfig) -> None:
         f"the fuel term needs a lunar world's engine powers; {e.name!r} has none (set false)",
     )
     _require(e.solver_unroll >= 1, "env.solver_unroll", f"must be >= 1, got {e.solver_unroll}")
+    _require(e.reset_pool >= 0, "env.reset_pool", f"must be >= 0 (0: off), got {e.reset_pool}")
     _require(
         e.solver_unroll == 1 or e.name.startswith("lunar"),
         "env.solver_unroll",

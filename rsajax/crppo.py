@@ -56,6 +56,8 @@ __all__ = [
     "make_config_world",
     "fuel_term",
     "batched_autoreset_step",
+    "make_reset_pool",
+    "pooled_autoreset_step",
     "any_across",
     "env_mesh",
     "METRIC_NAMES",
@@ -153,7 +155,9 @@ METRIC_NAMES = (
 
 class Trainer(NamedTuple):
     """`init(key) -> TrainState`; `run_chunk(state, n_updates) -> (state, metrics)`,
-    metrics a dict of [n_updates] arrays (METRIC_NAMES); `n_updates` total for the config."""
+    metrics a dict of [n_updates] arrays (METRIC_NAMES); `n_updates` total for the config;
+    `rollout(state, warmup) -> (state, Transition [rollout_steps, n_envs], last_value
+    [n_envs])`, one update's collection alone (not jitted)."""
 
     init: Any
     run_chunk: Any
@@ -162,6 +166,7 @@ class Trainer(NamedTuple):
     world: Any
     world_params: Any
     pilot: Any
+    rollout: Any = None
 
 
 # ----------------------------------------------------------------------------- pilots
@@ -317,19 +322,7 @@ def batched_autoreset_step(world, state, action, params, axis_name: str | None =
 
     def with_resets(_):
         fresh = jax.vmap(world.reset, in_axes=(0, None))(reset_key, params)
-
-        def pick(new, old):
-            return jnp.where(done.reshape(done.shape + (1,) * (old.ndim - 1)), new, old)
-
-        pipeline = jax.tree.map(pick, fresh.pipeline_state, stepped.pipeline_state)
-        info = dict(stepped.info)
-        for k, v in fresh.info.items():
-            if k in OUTCOME_KEYS or k in ("terminated", "truncated"):
-                continue  # the finished episode's flags stay with this transition
-            info[k] = jax.tree.map(pick, v, stepped.info[k])
-        info["rng"] = pick(fresh.info["rng"], rng)
-        info["final_obs"] = stepped.obs
-        return stepped.replace(pipeline_state=pipeline, obs=pick(fresh.obs, stepped.obs), info=info)
+        return _restart_finished(stepped, fresh, done, rng)
 
     def without_resets(_):
         info = dict(stepped.info)
@@ -338,6 +331,61 @@ def batched_autoreset_step(world, state, action, params, axis_name: str | None =
         return stepped.replace(info=info)
 
     return jax.lax.cond(any_across(jnp.any(done), axis_name), with_resets, without_resets, None)
+
+
+def _restart_finished(stepped, fresh, done, rng):
+    """`stepped` with the envs where `done` replaced by `fresh` (both [n, ...]), the
+    finished episodes' flags and last obs kept for this transition."""
+
+    def pick(new, old):
+        return jnp.where(done.reshape(done.shape + (1,) * (old.ndim - 1)), new, old)
+
+    pipeline = jax.tree.map(pick, fresh.pipeline_state, stepped.pipeline_state)
+    info = dict(stepped.info)
+    for k, v in fresh.info.items():
+        if k in OUTCOME_KEYS or k in ("terminated", "truncated"):
+            continue  # the finished episode's flags stay with this transition
+        info[k] = jax.tree.map(pick, v, stepped.info[k])
+    info["rng"] = pick(fresh.info["rng"], rng)
+    info["final_obs"] = stepped.obs
+    return stepped.replace(pipeline_state=pipeline, obs=pick(fresh.obs, stepped.obs), info=info)
+
+
+def make_reset_pool(world, params, key: jax.Array, size: int):
+    """`size` fresh env states ([size, ...]), each from its own key split from `key`."""
+    return jax.vmap(world.reset, in_axes=(0, None))(jax.random.split(key, size), params)
+
+
+def pooled_autoreset_step(world, state, action, params, pool, used, axis_name=None):
+    """`batched_autoreset_step` whose finished envs restart from `pool` (states made
+    ahead by `make_reset_pool`, [P, ...]) instead of resetting in this step.
+
+    `used` ([] int32) counts the pool's entries taken so far; the envs that finish in
+    this step take the next ones in env order, each entry once. Envs beyond the pool's
+    end reset from their own keys as `batched_autoreset_step` does, in a `lax.cond`
+    that runs only when the pool is short. Returns (state, used)."""
+    stepped = jax.vmap(world.step, in_axes=(0, 0, None))(state, action, params)
+    keys = jax.vmap(jax.random.split)(stepped.info["rng"])  # [n, 2, 2]
+    rng, reset_key = keys[:, 0], keys[:, 1]
+    done = stepped.done > 0.5
+    pool_size = pool.obs.shape[0]
+    entry = used + jnp.cumsum(done.astype(jnp.int32)) - 1  # [n]: the pool entry each takes
+    short = done & (entry >= pool_size)
+    taken = jax.tree.map(lambda x: x[jnp.clip(entry, 0, pool_size - 1)], pool)
+
+    def beyond_the_pool(_):
+        fresh = jax.vmap(world.reset, in_axes=(0, None))(reset_key, params)
+
+        def pick(new, old):
+            return jnp.where(short.reshape(short.shape + (1,) * (old.ndim - 1)), new, old)
+
+        return jax.tree.map(pick, fresh, taken)
+
+    fresh = jax.lax.cond(
+        any_across(jnp.any(short), axis_name), beyond_the_pool, lambda _: taken, None
+    )
+    used = used + jnp.sum(done.astype(jnp.int32))
+    return _restart_finished(stepped, fresh, done, rng), used
 
 
 def fuel_term(applied_action: jax.Array, pilot_action: jax.Array) -> jax.Array:
@@ -506,9 +554,14 @@ def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> 
     def rollout(ts: TrainState, warmup: jax.Array):
         copilot = ts.copilot
         flying_pilot = pilot_params(ts.hyper)
+        if env_cfg.reset_pool:
+            key, k_roll, k_pool = jax.random.split(ts.key, 3)
+            pool = make_reset_pool(world, world_params, k_pool, env_cfg.reset_pool)
+        else:
+            key, k_roll = jax.random.split(ts.key)
 
         def one_step(carry, key):
-            env_state, pilot_state, pilot_action, ep_ret, ep_cost = carry
+            (env_state, pilot_state, pilot_action, ep_ret, ep_cost), pool_used = carry
             k_res, k_pilot, k_reset, k_trunc = jax.random.split(key, 4)
             obs = env_state.obs
             mean, log_std = cp.policy_dist(copilot, obs, pilot_action)
@@ -519,7 +572,12 @@ def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> 
             value = cp.value(copilot, obs, pilot_action)
             residual = jnp.clip(raw, -cp.RESIDUAL_LIMIT, cp.RESIDUAL_LIMIT)
             applied = cp.apply_residual(pilot_action, residual)
-            stepped = v_step(env_state, applied)
+            if env_cfg.reset_pool:
+                stepped, pool_used = pooled_autoreset_step(
+                    world, env_state, applied, world_params, pool, pool_used, axis_name
+                )
+            else:
+                stepped = v_step(env_state, applied)
             env_reward = stepped.reward
             reward = env_reward
             if env_cfg.fuel_term:
@@ -570,13 +628,14 @@ def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> 
                 ep_cost * (1.0 - done),
             )
             # each device keeps stepping its own envs (and records their transitions)
-            return _over_envs(mesh, carry), _over_envs(mesh, transition)
+            return (_over_envs(mesh, carry), pool_used), _over_envs(mesh, transition)
 
-        key, k_roll = jax.random.split(ts.key)
         carry = (ts.env_state, ts.pilot_state, ts.pilot_action, ts.episode_return,
                  ts.episode_cost_return)  # fmt: skip
-        carry, traj = jax.lax.scan(one_step, carry, jax.random.split(k_roll, n_steps))
-        env_state, pilot_state, pilot_action, ep_ret, ep_cost = carry
+        carry, traj = jax.lax.scan(
+            one_step, (carry, jnp.zeros((), jnp.int32)), jax.random.split(k_roll, n_steps)
+        )
+        (env_state, pilot_state, pilot_action, ep_ret, ep_cost), _ = carry
         last_value = cp.value(copilot, env_state.obs, pilot_action)
         ts = ts.replace(
             env_state=env_state,
@@ -793,6 +852,7 @@ def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> 
         world=world,
         world_params=world_params,
         pilot=pilot,
+        rollout=rollout,
     )
 
 

@@ -105,6 +105,7 @@ def test_frozen():
         (["env.name=drone_stabilizer"], "env.fuel_term"),  # no engine powers there
         (["env.solver_unroll=0"], "env.solver_unroll"),
         (["env.fuel_term=false", "env.name=affine", "env.solver_unroll=4"], "env.solver_unroll"),
+        (["env.reset_pool=-1"], "env.reset_pool"),
         (["ppo=3"], "ppo"),  # a section set to a scalar
         (["ppo.gamma=1.5"], "ppo.gamma"),
         (["pilot.kind=clever"], "pilot.kind"),

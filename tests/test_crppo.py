@@ -222,6 +222,84 @@ def test_batched_autoreset_matches_core_autoreset():
     assert np.any(np.asarray(ref.info["crash"]) > 0) or ends >= n  # both branches ran
 
 
+def _affine_batch(n, max_steps=5):
+    from rsajax.envs import make
+
+    world, params = make("affine")
+    params = params.replace(max_steps=max_steps, bound=jnp.float32(1.5))  # frequent ends
+    keys = jax.random.split(jax.random.PRNGKey(3), n)
+    state = jax.vmap(world.reset, in_axes=(0, None))(keys, params)
+    return world, params, state.replace(info={**state.info, "final_obs": state.obs})
+
+
+def _row(tree, i):
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+@pytest.mark.parametrize("pool_size", [64, 3])
+def test_pooled_autoreset_takes_each_pool_entry_once(pool_size):
+    """Finished envs restart from the pool in env order, each entry once; what the pool
+    cannot cover resets from the env's own key, exactly as without a pool; the envs that
+    go on are stepped exactly as without a pool."""
+    n = 6
+    world, params, state = _affine_batch(n)
+    pool = crppo.make_reset_pool(world, params, jax.random.PRNGKey(9), pool_size)
+    plain_step = jax.jit(lambda s, a: crppo.batched_autoreset_step(world, s, a, params))
+    pool_step = jax.jit(lambda s, a, u: crppo.pooled_autoreset_step(world, s, a, params, pool, u))
+    used, ends, from_pool, beyond = jnp.zeros((), jnp.int32), 0, 0, 0
+    for t in range(12):
+        action = jax.random.uniform(jax.random.PRNGKey(t), (n, 2), minval=-1.0, maxval=1.0)
+        plain = plain_step(state, action)
+        new, new_used = pool_step(state, action, used)
+        done = np.asarray(plain.done) > 0.5
+        np.testing.assert_array_equal(np.asarray(new.done), np.asarray(plain.done))
+        assert int(new_used) == int(used) + int(done.sum())
+        entry = int(used)
+        for i in range(n):
+            if not done[i]:
+                assert _same(_row(new, i), _row(plain, i)), f"env {i} differs at step {t}"
+                continue
+            fresh = _row(new, i)
+            # the finished episode's flags and last obs stay with this transition
+            np.testing.assert_array_equal(fresh.info["final_obs"], plain.info["final_obs"][i])
+            assert float(fresh.info["terminated"]) == float(plain.info["terminated"][i])
+            if entry < pool_size:
+                assert _same(fresh.pipeline_state, _row(pool.pipeline_state, entry))
+                np.testing.assert_array_equal(fresh.obs, pool.obs[entry])
+                np.testing.assert_array_equal(fresh.info["rng"], pool.info["rng"][entry])
+                from_pool += 1
+            else:
+                assert _same(fresh.pipeline_state, _row(plain.pipeline_state, i))
+                np.testing.assert_array_equal(fresh.obs, plain.obs[i])
+                beyond += 1
+            entry += 1
+        ends += int(done.sum())
+        state, used = new, new_used
+    assert ends > pool_size or pool_size == 64
+    assert from_pool == min(ends, pool_size) and beyond == ends - from_pool
+
+
+def test_reset_pool_trains_and_draws_fresh_episodes():
+    """env.reset_pool: training runs, and every episode of a rollout starts from its own
+    state (no entry is reused); off, the trainer's key stream is as before."""
+    trainer = crppo.make_trainer(tiny("env.reset_pool=32"))
+    state, metrics = trainer.run_chunk(trainer.init(jax.random.PRNGKey(0)), 2)
+    assert all(np.all(np.isfinite(np.asarray(v))) for v in metrics.values())
+    # envs started at random points of their time limit, so some end within the rollout
+    trainer = crppo.make_trainer(
+        tiny(
+            "env.reset_pool=32", "env.stagger_start=true", "env.n_envs=16", "ppo.rollout_steps=64"
+        )  # fmt: skip
+    )
+    ts = trainer.init(jax.random.PRNGKey(1))
+    _, traj, _ = jax.jit(lambda s: trainer.rollout(s, jnp.bool_(False)))(ts)
+    ended = np.asarray(traj.terminated + traj.truncated) > 0.5  # [steps, envs]
+    assert ended[:-1].sum() >= 3
+    obs = np.asarray(traj.obs)
+    starts = [obs[t + 1, i] for t, i in zip(*np.nonzero(ended[:-1]), strict=True)]
+    assert len({tuple(np.round(x, 6)) for x in starts}) == len(starts)
+
+
 def test_scripted_lunar_expert_lands_in_gymnasium():
     """The repo-only expert flies gymnasium's Box2D lander (an independent simulator)."""
     gym = pytest.importorskip("gymnasium")

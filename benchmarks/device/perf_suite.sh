@@ -4,6 +4,8 @@
 #   PART=2 bash benchmarks/device/perf_suite.sh   # training, rollout, memory
 #   PART=3 UNROLL=8 bash benchmarks/device/perf_suite.sh   # the ceiling at solver unroll
 #       8, at the paper's update (512 x 64) and at the GPU shape (16384 x 64, mb 65536)
+#   PART=4 bash benchmarks/device/perf_suite.sh   # the ceiling with env.reset_pool, with
+#       and without XLA's command buffers for loops and conditionals
 # Every script is cut by `timeout` and writes its JSON after each row, so a cut keeps
 # what it measured. Nothing else may run on the card meanwhile: these are timings.
 # Sessions 4 and 5 ran everything in one call with 45-130 s per script, and compiling
@@ -36,6 +38,21 @@ if [ "${PART:-1}" = 1 ]; then
     b bench_ceiling 190 --n-envs 512 --set ppo.rollout_steps=64 --repeats 2 \
         --set env.solver_unroll="${UNROLL:-1}"
     b bench_world_speed 120 --worlds lunar_lander,drone_reacher --n-envs 4096,32768 --min-length 100
+elif [ "$PART" = 4 ]; then
+    # the ceiling at the paper's update (512 x 64, solver unroll 8) with the reset pool
+    # (env.reset_pool), then the same with XLA's command buffers (CUDA graphs) also
+    # covering while loops and conditionals, whose predicates otherwise go through the
+    # host on every trip; FLAGS picks the second run's XLA_FLAGS
+    cb="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE"
+    i=0
+    for flags in "" "${FLAGS:-$cb}"; do
+        i=$((i + 1))
+        XLA_FLAGS="$flags" b bench_ceiling "${LIMIT:-280}" --n-envs 512 \
+            --set ppo.rollout_steps=64 --set ppo.minibatch_size=256 --repeats 2 \
+            --set env.solver_unroll="${UNROLL:-8}" --set env.reset_pool="${POOL:-512}"
+        echo "$flags" > "$R/ceiling_pool_$i.flags"
+        for f in json md log; do mv "$R/bench_ceiling.$f" "$R/ceiling_pool_$i.$f"; done
+    done
 elif [ "$PART" = 3 ]; then
     # CEILING_ENVS picks the shapes (default both): 512 is the paper's update as the GPU
     # copilots collect it, 16384 the GPU shape (64 steps, minibatch 65536)
