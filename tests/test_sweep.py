@@ -82,7 +82,19 @@ def test_load_sweep_gives_members_times_seeds_and_refuses_what_cannot_be_vmapped
 
 def test_each_sweep_member_equals_its_run_alone(tmp_path):
     # one seed each: the program is then the CLI test's below (one compile for both)
-    _, runs = C.load_sweep(_sweep_file(tmp_path, seeds=(0,), **MEMBERS))
+    _check_members_equal_runs_alone(tmp_path, MEMBERS)
+
+
+@pytest.mark.slow  # its own two compiles (~40 s)
+def test_sweep_members_with_a_reset_pool_equal_their_runs_alone(tmp_path):
+    """env.reset_pool under the sweep's vmap: a pool per run, from the run's own key;
+    staggered starts make episodes end (and take pool entries) within the updates."""
+    extra = ["env.reset_pool=8", "env.stagger_start=true"]
+    _check_members_equal_runs_alone(tmp_path, {k: v + extra for k, v in MEMBERS.items()})
+
+
+def _check_members_equal_runs_alone(tmp_path, members):
+    _, runs = C.load_sweep(_sweep_file(tmp_path, seeds=(0,), **members))
     trainer = sweep.make_sweep_trainer(runs)
     assert trainer.pilot_index == [0, 1]
     n = trainer.n_updates
