@@ -47,6 +47,7 @@ elif [ "$PART" = 4 ]; then
     i=0
     for flags in "" "${FLAGS:-$cb}"; do
         i=$((i + 1))
+        [ -n "${ONLY:-}" ] && [ "$ONLY" != "$i" ] && continue  # ONLY=1 or 2: that run alone
         XLA_FLAGS="$flags" b bench_ceiling "${LIMIT:-280}" --n-envs 512 \
             --set ppo.rollout_steps=64 --set ppo.minibatch_size=256 --repeats 2 \
             --set env.solver_unroll="${UNROLL:-8}" --set env.reset_pool="${POOL:-512}"
