@@ -86,6 +86,10 @@ print(json.dumps({
 
 @pytest.fixture(scope="module")
 def two_devices() -> dict:
+    return _run_child(OVERRIDES)
+
+
+def _run_child(overrides) -> dict:
     env = dict(
         os.environ,
         JAX_PLATFORMS="cpu",
@@ -96,7 +100,7 @@ def two_devices() -> dict:
         env["JAX_COMPILATION_CACHE_DIR"] = cache
         env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "1"
     done = subprocess.run(
-        [sys.executable, "-c", CHILD, json.dumps(OVERRIDES)],
+        [sys.executable, "-c", CHILD, json.dumps(overrides)],
         capture_output=True,
         text=True,
         timeout=900,
@@ -150,6 +154,19 @@ def test_two_devices_train_as_one(two_devices):
         np.testing.assert_allclose(b, a, rtol=RTOL, atol=ATOL)
     moved = max(np.max(np.abs(np.asarray(a))) for a in p_one)
     assert moved > 0  # the params are not all zero: the comparison compares something
+
+
+@pytest.mark.slow  # its own subprocess and compiles (~1 min)
+def test_two_devices_train_as_one_with_a_reset_pool():
+    """env.reset_pool over split envs: the pool's entries are handed out in global env
+    order across the devices, so two devices still train as one."""
+    r = _run_child(OVERRIDES + ["env.reset_pool=8", "env.stagger_start=true"])
+    one, two = r["metrics_one"], r["metrics_two"]
+    assert sum(one["episodes"]) > 0  # episodes ended and took pool entries
+    for name in crppo.METRIC_NAMES:
+        np.testing.assert_allclose(two[name], one[name], rtol=RTOL, atol=ATOL, err_msg=name)
+    for a, b in zip(r["params_one"], r["params_two"], strict=True):
+        np.testing.assert_allclose(b, a, rtol=RTOL, atol=ATOL)
 
 
 def test_more_devices_than_exist_is_a_named_error(two_devices):
