@@ -572,7 +572,8 @@ def _joint_consts(jc, j):
 
     The effective mass k is the same in every sweep of a step, so the parts of its
     solves that depend on k alone are formed here, once, by the same operations Box2D
-    repeats in each sweep (bit-identical, and a third fewer operations per sweep)."""
+    repeats in each sweep (the same values, up to where the compiler fuses and contracts
+    them; a quarter fewer operations per joint by XLA's count)."""
     k = tuple(x[j] for x in jc["k"])
     return dict(
         ra=(jc["ra"][j][0], jc["ra"][j][1]),
@@ -605,7 +606,8 @@ def _s_joint_velocity(
     else:
         wa, wb, motor = segment(_s_joint_motor, wa, wb, motor, c, ia, ib, max_motor)
     d = segment(_s_joint_point_limit, va, wa, vb, wb, impulse[2], c)
-    return segment(_s_joint_apply, va, wa, vb, wb, impulse, motor, d, c, ma, ia, mb, ib)
+    va, wa, vb, wb, impulse = segment(_s_joint_apply, va, wa, vb, wb, impulse, d, c, ma, ia, mb, ib)
+    return va, wa, vb, wb, impulse, motor
 
 
 def _s_joint_block_motor(va, wa, vb, wb, impulse, motor, c, ma, ia, mb, ib, max_motor):
@@ -657,14 +659,14 @@ def _s_joint_point_limit(va, wa, vb, wb, iz, c):
     return _s_where(state != LIMIT_INACTIVE, lim, (pt[0], pt[1], zero))
 
 
-def _s_joint_apply(va, wa, vb, wb, impulse, motor, d, c, ma, ia, mb, ib):
+def _s_joint_apply(va, wa, vb, wb, impulse, d, c, ma, ia, mb, ib):
     impulse = (impulse[0] + d[0], impulse[1] + d[1], impulse[2] + d[2])
     p = (d[0], d[1])
     va = _s_axpy(va, -ma, p)
     wa = wa - ia * (_s_cross(c["ra"], p) + d[2])
     vb = _s_axpy(vb, mb, p)
     wb = wb + ib * (_s_cross(c["rb"], p) + d[2])
-    return va, wa, vb, wb, impulse, motor
+    return va, wa, vb, wb, impulse
 
 
 def _contact_consts(cc, leg, slot):

@@ -28,6 +28,7 @@ all-reduced (the "devices" section below; docs/training.md, "Several devices and
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -315,10 +316,7 @@ def batched_autoreset_step(world, state, action, params, axis_name: str | None =
     step, and most steps end no episode). state leaves [n, ...], action [n, act].
     Under an outer vmap (over seeds) the cond becomes a select and both sides run,
     unless that vmap's `axis_name` is given (`any_across`)."""
-    stepped = jax.vmap(world.step, in_axes=(0, 0, None))(state, action, params)
-    keys = jax.vmap(jax.random.split)(stepped.info["rng"])  # [n, 2, 2]
-    rng, reset_key = keys[:, 0], keys[:, 1]
-    done = stepped.done > 0.5
+    stepped, rng, reset_key, done = _step_batch(world, state, action, params)
 
     def with_resets(_):
         fresh = jax.vmap(world.reset, in_axes=(0, None))(reset_key, params)
@@ -333,13 +331,23 @@ def batched_autoreset_step(world, state, action, params, axis_name: str | None =
     return jax.lax.cond(any_across(jnp.any(done), axis_name), with_resets, without_resets, None)
 
 
+def _step_batch(world, state, action, params):
+    """One step of every env: (stepped, rng [n, 2] the envs' next keys, reset_key [n, 2]
+    the keys a reset in this step would use, done [n] bool)."""
+    stepped = jax.vmap(world.step, in_axes=(0, 0, None))(state, action, params)
+    keys = jax.vmap(jax.random.split)(stepped.info["rng"])  # [n, 2, 2]
+    return stepped, keys[:, 0], keys[:, 1], stepped.done > 0.5
+
+
+def _where_envs(mask, new, old):
+    """new where mask ([n] bool) else old, for one [n, ...] leaf."""
+    return jnp.where(mask.reshape(mask.shape + (1,) * (old.ndim - 1)), new, old)
+
+
 def _restart_finished(stepped, fresh, done, rng):
     """`stepped` with the envs where `done` replaced by `fresh` (both [n, ...]), the
     finished episodes' flags and last obs kept for this transition."""
-
-    def pick(new, old):
-        return jnp.where(done.reshape(done.shape + (1,) * (old.ndim - 1)), new, old)
-
+    pick = functools.partial(_where_envs, done)
     pipeline = jax.tree.map(pick, fresh.pipeline_state, stepped.pipeline_state)
     info = dict(stepped.info)
     for k, v in fresh.info.items():
@@ -364,10 +372,7 @@ def pooled_autoreset_step(world, state, action, params, pool, used, axis_name=No
     this step take the next ones in env order, each entry once. Envs beyond the pool's
     end reset from their own keys as `batched_autoreset_step` does, in a `lax.cond`
     that runs only when the pool is short. Returns (state, used)."""
-    stepped = jax.vmap(world.step, in_axes=(0, 0, None))(state, action, params)
-    keys = jax.vmap(jax.random.split)(stepped.info["rng"])  # [n, 2, 2]
-    rng, reset_key = keys[:, 0], keys[:, 1]
-    done = stepped.done > 0.5
+    stepped, rng, reset_key, done = _step_batch(world, state, action, params)
     pool_size = pool.obs.shape[0]
     entry = used + jnp.cumsum(done.astype(jnp.int32)) - 1  # [n]: the pool entry each takes
     short = done & (entry >= pool_size)
@@ -375,11 +380,7 @@ def pooled_autoreset_step(world, state, action, params, pool, used, axis_name=No
 
     def beyond_the_pool(_):
         fresh = jax.vmap(world.reset, in_axes=(0, None))(reset_key, params)
-
-        def pick(new, old):
-            return jnp.where(short.reshape(short.shape + (1,) * (old.ndim - 1)), new, old)
-
-        return jax.tree.map(pick, fresh, taken)
+        return jax.tree.map(functools.partial(_where_envs, short), fresh, taken)
 
     fresh = jax.lax.cond(
         any_across(jnp.any(short), axis_name), beyond_the_pool, lambda _: taken, None
