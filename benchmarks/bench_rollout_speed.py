@@ -53,9 +53,7 @@ def make_rollout(config, pilot=None):
         # first state and the rollout can be checked against the trainer's
         _, k_cop, k_env, k_pinit, k_pact = jax.random.split(key, 5)
         copilot = cp.init_copilot(k_cop, family, world.observation_size, world.action_size, hidden)
-        env_state = jax.vmap(world.reset, in_axes=(0, None))(
-            jax.random.split(k_env, n_envs), params
-        )
+        env_state = crppo.make_reset_pool(world, params, k_env, n_envs)
         env_state = env_state.replace(info={**env_state.info, "final_obs": env_state.obs})
         pilot_state = pilot.init(k_pinit, n_envs)
         pilot_action, pilot_state = pilot.act(pilot.params, pilot_state, env_state.obs, k_pact)

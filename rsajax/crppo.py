@@ -494,7 +494,6 @@ def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> 
     mesh = env_mesh(config)  # None on one device: no sharding constraints at all
     optimiser = _adam(ppo.adam_eps, ppo.max_grad_norm)
     lambda_optimiser = _adam(ppo.adam_eps)
-    v_reset = jax.vmap(world.reset, in_axes=(0, None))
 
     def v_step(state, action):
         return batched_autoreset_step(world, state, action, world_params, axis_name)
@@ -512,7 +511,7 @@ def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> 
         hyper = hyper_from_config(config) if hyper is None else hyper
         key, k_cop, k_env, k_pilot_init, k_pilot_act = jax.random.split(key, 5)
         copilot = cp.init_copilot(k_cop, family, obs_size, act_size, tuple(ppo.hidden))
-        env_state = v_reset(jax.random.split(k_env, n_envs), world_params)
+        env_state = make_reset_pool(world, world_params, k_env, n_envs)
         if env_cfg.stagger_start:
             key, k_stagger = jax.random.split(key)
             elapsed = jax.random.randint(k_stagger, (n_envs,), 0, core.time_limit(world_params))
