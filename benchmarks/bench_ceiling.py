@@ -192,6 +192,11 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--rollout-length", type=int, default=None, help="default: rollout_steps")
     ap.add_argument("--matmul-chain", type=int, default=200)
+    ap.add_argument(
+        "--skip-rollout",
+        action="store_true",
+        help="time training only (the rollout-alone programs double a GPU's compile time)",
+    )
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -209,7 +214,11 @@ def main(argv=None) -> int:
         for name, config in (("preset", preset), ("affine", twin)):
             train = bench_train_speed.measure(config, args.updates, args.repeats)
             length = args.rollout_length or config.ppo.rollout_steps
-            rollout = bench_rollout_speed.measure(config, length, args.repeats)
+            rollout = (
+                None
+                if args.skip_rollout
+                else bench_rollout_speed.measure(config, length, args.repeats)
+            )
             row[name] = {
                 "world": config.env.name,
                 "train": train,
@@ -221,9 +230,12 @@ def main(argv=None) -> int:
             row[name]["xla_flops"]["whole_chunk_per_step"] = (
                 chunk / train["steps_per_call"] if chunk is not None else None
             )
+            rollout_line = (
+                "skipped" if rollout is None else f"{rollout['steps_per_s']:,.0f} steps/s"
+            )
             print(
                 f"  {n} envs {config.env.name}: train {train['steps_per_s']:,.0f} steps/s, "
-                f"rollout {rollout['steps_per_s']:,.0f} steps/s",
+                f"rollout {rollout_line}",
                 file=sys.stderr,
                 flush=True,
             )
@@ -231,7 +243,9 @@ def main(argv=None) -> int:
             row["preset"]["train"]["steps_per_s"] / row["affine"]["train"]["steps_per_s"]
         )
         row["rollout_fraction_of_ceiling"] = (
-            row["preset"]["rollout"]["steps_per_s"] / row["affine"]["rollout"]["steps_per_s"]
+            None
+            if args.skip_rollout
+            else row["preset"]["rollout"]["steps_per_s"] / row["affine"]["rollout"]["steps_per_s"]
         )
         rows.append(row)
         benchlib.write_json(args.json, "ceiling", m, False, overrides=args.set, rows=rows)
@@ -276,7 +290,7 @@ def main(argv=None) -> int:
                     r["n_envs"],
                     r[k]["world"],
                     r[k]["train"]["steps_per_s"],
-                    r[k]["rollout"]["steps_per_s"],
+                    r[k]["rollout"]["steps_per_s"] if r[k]["rollout"] else float("nan"),
                     r["train_fraction_of_ceiling"] if k == "preset" else 1.0,
                     float(r[k]["hand_flops"]["train_per_step"]),
                     float(r[k]["xla_flops"].get("train_per_step", float("nan"))),
