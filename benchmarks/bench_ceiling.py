@@ -24,6 +24,7 @@ count is given for both, so the ceiling is the twin's network cost, not the pres
 
     python benchmarks/bench_ceiling.py --json ceiling.json
     python benchmarks/bench_ceiling.py --n-envs 32 --set ppo.rollout_steps=256
+    python benchmarks/bench_ceiling.py --n-envs 32,256,1024 --transitions 32768
 """
 
 from __future__ import annotations
@@ -191,6 +192,14 @@ def main(argv=None) -> int:
     ap.add_argument("--updates", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--rollout-length", type=int, default=None, help="default: rollout_steps")
+    ap.add_argument(
+        "--transitions",
+        type=int,
+        default=None,
+        help="hold the update's batch at this many transitions: each env count n gets "
+        "ppo.rollout_steps = transitions / n (n must divide it), so the rows compare the "
+        "same update collected by more or fewer envs",
+    )
     ap.add_argument("--matmul-chain", type=int, default=200)
     ap.add_argument(
         "--skip-rollout",
@@ -201,6 +210,10 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     sizes = benchlib.parse_sizes(args.n_envs)
+    if args.transitions is not None:
+        bad = [n for n in sizes if n < 1 or args.transitions % n]
+        if args.transitions < 1 or bad:
+            ap.error(f"--transitions {args.transitions} is not a multiple of env counts {bad}")
     m = benchlib.machine()
     import jax
 
@@ -208,9 +221,12 @@ def main(argv=None) -> int:
 
     rows = []
     for n in sizes:
-        preset = bench_train_speed.bench_config(args.config, n, args.set)
+        sets = list(args.set)
+        if args.transitions is not None:
+            sets.append(f"ppo.rollout_steps={args.transitions // n}")
+        preset = bench_train_speed.bench_config(args.config, n, sets)
         twin = affine_twin(preset)
-        row = {"n_envs": n, "config": args.config}
+        row = {"n_envs": n, "rollout_steps": preset.ppo.rollout_steps, "config": args.config}
         for name, config in (("preset", preset), ("affine", twin)):
             train = bench_train_speed.measure(config, args.updates, args.repeats)
             length = args.rollout_length or config.ppo.rollout_steps
@@ -276,6 +292,7 @@ def main(argv=None) -> int:
         benchlib.table(
             [
                 "envs",
+                "steps per rollout",
                 "world",
                 "train steps/s",
                 "rollout steps/s",
@@ -288,6 +305,7 @@ def main(argv=None) -> int:
             [
                 (
                     r["n_envs"],
+                    r["rollout_steps"],
                     r[k]["world"],
                     r[k]["train"]["steps_per_s"],
                     r[k]["rollout"]["steps_per_s"] if r[k]["rollout"] else float("nan"),

@@ -7,7 +7,7 @@
 #   PART=4 bash benchmarks/device/perf_suite.sh   # the ceiling with env.reset_pool, with
 #       and without XLA's command buffers for loops and conditionals
 #   PART=5 bash benchmarks/device/perf_suite.sh   # the ceiling against the env count at
-#       the paper's update (32768 transitions, minibatch 256): SHAPES="envs:steps ..."
+#       the paper's update (32768 transitions, minibatch 256): CEILING_ENVS=2048,4096,512
 # Every script is cut by `timeout` and writes its JSON after each row, so a cut keeps
 # what it measured. Nothing else may run on the card meanwhile: these are timings.
 # Sessions 4 and 5 ran everything in one call with 45-130 s per script, and compiling
@@ -62,13 +62,9 @@ elif [ "$PART" = 5 ]; then
     # (about as long at 2048 envs as at 512), so its cost per env step falls with the env
     # count while the update's does not. Training only (--skip-rollout): the rollout-alone
     # programs would double the compile time. Each row's twin is measured in the same call.
-    for shape in ${SHAPES:-2048:16 4096:8 512:64}; do
-        n=${shape%%:*} t=${shape##*:}
-        b bench_ceiling "${LIMIT:-200}" --n-envs "$n" --set ppo.rollout_steps="$t" \
-            --set ppo.minibatch_size=256 --repeats 2 --skip-rollout \
-            --set env.solver_unroll="${UNROLL:-8}" --set env.reset_pool="${POOL:-512}"
-        for f in json md log; do mv "$R/bench_ceiling.$f" "$R/ceiling_${n}x${t}.$f"; done
-    done
+    b bench_ceiling "${LIMIT:-540}" --n-envs "${CEILING_ENVS:-2048,4096,512}" \
+        --transitions 32768 --set ppo.minibatch_size=256 --repeats 2 --skip-rollout \
+        --set env.solver_unroll="${UNROLL:-8}" --set env.reset_pool="${POOL:-512}"
 elif [ "$PART" = 3 ]; then
     # CEILING_ENVS picks the shapes (default both): 512 is the paper's update as the GPU
     # copilots collect it, 16384 the GPU shape (64 steps, minibatch 65536)
