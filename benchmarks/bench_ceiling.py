@@ -25,6 +25,11 @@ count is given for both, so the ceiling is the twin's network cost, not the pres
     python benchmarks/bench_ceiling.py --json ceiling.json
     python benchmarks/bench_ceiling.py --n-envs 32 --set ppo.rollout_steps=256
     python benchmarks/bench_ceiling.py --n-envs 32,256,1024 --transitions 32768
+
+The preset's and the twin's programs are both compiled before either is timed, and
+their timed calls alternate (benchlib.interleaved_times), so a shared machine's drift
+within a row hits both; `train_fraction_paired` is the median of the per-round ratios,
+`train_fraction_of_ceiling` the ratio of the medians.
 """
 
 from __future__ import annotations
@@ -185,6 +190,17 @@ def matmul_rate(m: int, k: int, n: int, chain: int, repeats: int) -> dict:
     }
 
 
+def _steps_per_call(row: dict) -> int:
+    return row.get("steps_per_call") or row["n_envs"] * row["scan_length"]
+
+
+def _timed_pair(prepared: dict, repeats: int) -> dict:
+    """{name: row} from {name: (call, row)} prepared programs timed in alternation."""
+    names = list(prepared)
+    times = benchlib.interleaved_times([prepared[k][0] for k in names], repeats)
+    return {k: prepared[k][1](t) for k, t in zip(names, times, strict=True)}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="configs/lunar_default.yaml")
@@ -227,42 +243,53 @@ def main(argv=None) -> int:
         preset = bench_train_speed.bench_config(args.config, n, sets)
         twin = affine_twin(preset)
         row = {"n_envs": n, "rollout_steps": preset.ppo.rollout_steps, "config": args.config}
-        for name, config in (("preset", preset), ("affine", twin)):
-            train = bench_train_speed.measure(config, args.updates, args.repeats)
-            length = args.rollout_length or config.ppo.rollout_steps
-            rollout = (
-                None
-                if args.skip_rollout
-                else bench_rollout_speed.measure(config, length, args.repeats)
+        configs = {"preset": preset, "affine": twin}
+        # Both programs are compiled first and their timed calls alternate, so a drift
+        # of the shared machine's speed within the row hits both sides alike.
+        train = _timed_pair(
+            {k: bench_train_speed.prepare(c, args.updates) for k, c in configs.items()},
+            args.repeats,
+        )
+        rollout = {"preset": None, "affine": None}
+        if not args.skip_rollout:
+            rollout = _timed_pair(
+                {
+                    k: bench_rollout_speed.prepare(c, args.rollout_length or c.ppo.rollout_steps)
+                    for k, c in configs.items()
+                },
+                args.repeats,
             )
+        for name, config in configs.items():
             row[name] = {
                 "world": config.env.name,
-                "train": train,
-                "rollout": rollout,
+                "train": train[name],
+                "rollout": rollout[name],
                 "hand_flops": hand_flops(config),
                 "xla_flops": xla_flops(config),
             }
-            chunk = train["flops_per_call_xla"]
+            chunk = train[name]["flops_per_call_xla"]
             row[name]["xla_flops"]["whole_chunk_per_step"] = (
-                chunk / train["steps_per_call"] if chunk is not None else None
+                chunk / train[name]["steps_per_call"] if chunk is not None else None
             )
-            rollout_line = (
-                "skipped" if rollout is None else f"{rollout['steps_per_s']:,.0f} steps/s"
-            )
+            r = rollout[name]
+            rollout_line = "skipped" if r is None else f"{r['steps_per_s']:,.0f} steps/s"
             print(
-                f"  {n} envs {config.env.name}: train {train['steps_per_s']:,.0f} steps/s, "
-                f"rollout {rollout_line}",
+                f"  {n} envs {config.env.name}: train {train[name]['steps_per_s']:,.0f} "
+                f"steps/s, rollout {rollout_line}",
                 file=sys.stderr,
                 flush=True,
             )
-        row["train_fraction_of_ceiling"] = (
-            row["preset"]["train"]["steps_per_s"] / row["affine"]["train"]["steps_per_s"]
-        )
-        row["rollout_fraction_of_ceiling"] = (
-            None
-            if args.skip_rollout
-            else row["preset"]["rollout"]["steps_per_s"] / row["affine"]["rollout"]["steps_per_s"]
-        )
+        for part, timed in (("train", train), ("rollout", rollout)):
+            if timed["preset"] is None:
+                row[f"{part}_fraction_of_ceiling"] = None
+                row[f"{part}_fraction_paired"] = None
+                continue
+            # ratio of the medians, and the median of the per-round ratios (the same
+            # steps per call on both sides, so a ratio of seconds is one of steps/s)
+            p, t = timed["preset"], timed["affine"]
+            row[f"{part}_fraction_of_ceiling"] = p["steps_per_s"] / t["steps_per_s"]
+            if _steps_per_call(p) == _steps_per_call(t):
+                row[f"{part}_fraction_paired"] = benchlib.paired_ratio(t["times_s"], p["times_s"])
         rows.append(row)
         benchlib.write_json(args.json, "ceiling", m, False, overrides=args.set, rows=rows)
 
@@ -297,6 +324,7 @@ def main(argv=None) -> int:
                 "train steps/s",
                 "rollout steps/s",
                 "train of ceiling",
+                "paired calls",
                 "hand FLOP/step",
                 "XLA FLOP/step",
                 "of layer matmul",
@@ -310,6 +338,7 @@ def main(argv=None) -> int:
                     r[k]["train"]["steps_per_s"],
                     r[k]["rollout"]["steps_per_s"] if r[k]["rollout"] else float("nan"),
                     r["train_fraction_of_ceiling"] if k == "preset" else 1.0,
+                    (r["train_fraction_paired"] if k == "preset" else 1.0) or float("nan"),
                     float(r[k]["hand_flops"]["train_per_step"]),
                     float(r[k]["xla_flops"].get("train_per_step", float("nan"))),
                     r[k]["fraction_of_matmul_rate"]["update_layer"],

@@ -4,7 +4,13 @@
 
 Reads the `rows` of bench_world_speed, bench_rollout_speed or bench_train_speed JSON
 (each row: n_envs, steps_per_s, and world or config); one line per (world or config,
-device), so files from the CPU and a GPU share one figure.
+device), so files from the CPU and a GPU share one figure. bench_ceiling JSON gives two
+lines per file, the preset's and its zero-cost twin's training steps/s; with
+`--ceiling-fraction` the figure is instead the preset's fraction of its ceiling against
+the env count (linear axis, the issue's 60% drawn as a dashed line).
+
+    python benchmarks/bench_plot.py ceiling_cpu.json ceiling_gpu.json --ceiling-fraction \
+        --out docs/img/perf_ceiling_fraction.png
 """
 
 from __future__ import annotations
@@ -18,7 +24,35 @@ TITLES = {
     "world_speed": "World steps/s (random actions, auto-reset)",
     "rollout_speed": "Rollout steps/s (world + pilot + copilot, no update)",
     "train_speed": "Training steps/s (rollout + PPO update)",
+    "ceiling": "Training steps/s: the preset and its zero-cost twin",
 }
+TARGET_FRACTION = 0.6  # issue 8's target share of the zero-cost ceiling
+
+
+def ceiling_series(payload: dict) -> dict[str, list[tuple[int, float]]]:
+    """bench_ceiling rows: the preset's and the twin's training steps/s against envs."""
+    device = payload.get("machine", {}).get("device_kind", "?")
+    lines: dict[str, list[tuple[int, float]]] = defaultdict(list)
+    for row in payload.get("rows", []):
+        for part, name in (("preset", None), ("affine", "zero-cost twin")):
+            entry = row.get(part, {})
+            sps = entry.get("train", {}).get("steps_per_s")
+            if sps is None:
+                continue
+            label = f"{name or entry.get('world', part)}, {device}"
+            lines[label].append((int(row["n_envs"]), float(sps)))
+    return lines
+
+
+def fraction_series(payload: dict) -> dict[str, list[tuple[int, float]]]:
+    """bench_ceiling rows: the preset's training fraction of its ceiling against envs."""
+    device = payload.get("machine", {}).get("device_kind", "?")
+    points = [
+        (int(r["n_envs"]), float(r["train_fraction_of_ceiling"]))
+        for r in payload.get("rows", [])
+        if r.get("train_fraction_of_ceiling") is not None
+    ]
+    return {device: points} if points else {}
 
 
 def series(payload: dict) -> dict[str, list[tuple[int, float]]]:
@@ -39,6 +73,11 @@ def main(argv=None) -> int:
     ap.add_argument("json", nargs="+", help="benchmark JSON files")
     ap.add_argument("--out", required=True, help="PNG to write")
     ap.add_argument("--title", default=None)
+    ap.add_argument(
+        "--ceiling-fraction",
+        action="store_true",
+        help="bench_ceiling JSON only: plot the preset's fraction of its ceiling",
+    )
     args = ap.parse_args(argv)
 
     import matplotlib
@@ -48,16 +87,30 @@ def main(argv=None) -> int:
 
     payloads = [json.loads(Path(p).read_text()) for p in args.json]
     kinds = {p.get("benchmark") for p in payloads}
+    if args.ceiling_fraction and kinds != {"ceiling"}:
+        ap.error(f"--ceiling-fraction reads bench_ceiling JSON only, got {sorted(map(str, kinds))}")
     fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
     for payload in payloads:
-        for label, points in series(payload).items():
+        if args.ceiling_fraction:
+            lines = fraction_series(payload)
+        elif payload.get("benchmark") == "ceiling":
+            lines = ceiling_series(payload)
+        else:
+            lines = series(payload)
+        for label, points in lines.items():
             points.sort()
             ax.plot([n for n, _ in points], [s for _, s in points], "o-", label=label)
     ax.set_xscale("log", base=2)
-    ax.set_yscale("log")
     ax.set_xlabel("number of envs")
-    ax.set_ylabel("env steps per second")
-    title = args.title or " / ".join(TITLES.get(k, str(k)) for k in sorted(kinds, key=str))
+    if args.ceiling_fraction:
+        ax.axhline(TARGET_FRACTION, color="gray", ls="--", lw=1, label="issue 8's target")
+        ax.set_ylim(0.0, 1.0)
+        ax.set_ylabel("training steps/s, preset / zero-cost twin")
+        title = args.title or "Fraction of the zero-cost ceiling at the same update"
+    else:
+        ax.set_yscale("log")
+        ax.set_ylabel("env steps per second")
+        title = args.title or " / ".join(TITLES.get(k, str(k)) for k in sorted(kinds, key=str))
     ax.set_title(title, fontsize=10)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)

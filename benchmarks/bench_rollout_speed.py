@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import statistics
 import sys
 import time
 
@@ -117,7 +118,9 @@ def make_rollout(config, pilot=None):
     return init, run
 
 
-def measure(config, length: int, repeats: int, pilot=None) -> dict:
+def prepare(config, length: int, pilot=None):
+    """Compile a `length`-step rollout of `config` and warm it up; (call, row) as in
+    bench_train_speed.prepare."""
     import jax
 
     init, run = make_rollout(config, pilot)
@@ -134,11 +137,21 @@ def measure(config, length: int, repeats: int, pilot=None) -> dict:
         benchlib.block(state["summary"])
 
     call()  # warm-up
-    median, times = benchlib.median_time(call, repeats)
-    return benchlib.scan_speed_row(
-        config.env.name, config.env.n_envs, length, compile_s, median, times,
-        flops_per_call_xla=benchlib.cost_flops(compiled),
-    )  # fmt: skip
+    flops = benchlib.cost_flops(compiled)
+
+    def row(times) -> dict:
+        return benchlib.scan_speed_row(
+            config.env.name, config.env.n_envs, length, compile_s, statistics.median(times),
+            times, flops_per_call_xla=flops,
+        )  # fmt: skip
+
+    return call, row
+
+
+def measure(config, length: int, repeats: int, pilot=None) -> dict:
+    """Rollout env steps/s of `config`: the median of `repeats` warm calls."""
+    call, row = prepare(config, length, pilot)
+    return row(benchlib.median_time(call, repeats)[1])
 
 
 def load_config(path: str, n_envs: int, overrides=()):

@@ -18,6 +18,7 @@ updates train the policy as most of a run does.
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 import time
 
@@ -44,7 +45,12 @@ def bench_config(path: str, n_envs: int, overrides=()):
     return config_lib.load(path, sets + [f"ppo.minibatch_size={minibatch}"])
 
 
-def measure(config, updates: int, repeats: int, pilot=None) -> dict:
+def prepare(config, updates: int, pilot=None):
+    """Compile `updates` training updates of `config` and warm them up.
+
+    Returns (call, row): call() runs one timed chunk and blocks until it is done;
+    row(times) is the result row for the seconds measured of such calls. Split so that
+    two programs can be timed in alternation (benchlib.interleaved_times)."""
     import jax
 
     from rsajax import crppo
@@ -64,30 +70,40 @@ def measure(config, updates: int, repeats: int, pilot=None) -> dict:
         box["state"], box["metrics"] = benchlib.block(compiled(box["state"]))
 
     call()  # warm-up
-    median, times = benchlib.median_time(call, repeats)
     steps = updates * d.batch_size
     chunk_flops = benchlib.cost_flops(compiled)
-    return {
-        "world": config.env.name,
-        "pilot": trainer.pilot.name,
-        "n_envs": config.env.n_envs,
-        "rollout_steps": config.ppo.rollout_steps,
-        "minibatch_size": config.ppo.minibatch_size,
-        "n_minibatches": d.n_minibatches,
-        "epochs": config.ppo.epochs,
-        "hidden": list(config.ppo.hidden),
-        "updates_timed": updates,
-        "steps_per_call": steps,
-        "init_s": round(init_s, 3),
-        "compile_s": round(compile_s, 3),
-        "times_s": [round(t, 4) for t in times],
-        "median_s": median,
-        "steps_per_s": steps / median,
-        # XLA's estimate for the compiled chunk; loops (scans) may be counted once, not
-        # per trip: bench_ceiling.py counts per env step from loop-free pieces as well.
-        "flops_per_call_xla": chunk_flops,
-        "final_value_loss": float(box["metrics"]["value_loss"][-1]),
-    }
+
+    def row(times) -> dict:
+        median = statistics.median(times)
+        return {
+            "world": config.env.name,
+            "pilot": trainer.pilot.name,
+            "n_envs": config.env.n_envs,
+            "rollout_steps": config.ppo.rollout_steps,
+            "minibatch_size": config.ppo.minibatch_size,
+            "n_minibatches": d.n_minibatches,
+            "epochs": config.ppo.epochs,
+            "hidden": list(config.ppo.hidden),
+            "updates_timed": updates,
+            "steps_per_call": steps,
+            "init_s": round(init_s, 3),
+            "compile_s": round(compile_s, 3),
+            "times_s": [round(t, 4) for t in times],
+            "median_s": median,
+            "steps_per_s": steps / median,
+            # XLA's estimate for the compiled chunk; loops (scans) may be counted once,
+            # not per trip: bench_ceiling.py counts per env step from loop-free pieces.
+            "flops_per_call_xla": chunk_flops,
+            "final_value_loss": float(box["metrics"]["value_loss"][-1]),
+        }
+
+    return call, row
+
+
+def measure(config, updates: int, repeats: int, pilot=None) -> dict:
+    """Training env steps/s of `config`: the median of `repeats` warm calls."""
+    call, row = prepare(config, updates, pilot)
+    return row(benchlib.median_time(call, repeats)[1])
 
 
 def main(argv=None) -> int:

@@ -128,6 +128,30 @@ def median_time(call: Callable[[], Any], repeats: int) -> tuple[float, list[floa
     return statistics.median(times), times
 
 
+def interleaved_times(calls: Sequence[Callable[[], Any]], repeats: int) -> list[list[float]]:
+    """Seconds of `repeats` calls of each of `calls`, taken in alternation (ABBA order,
+    so neither program always runs first): on a shared machine whose speed drifts
+    within minutes, the programs then see the same drift and their ratio stays fair.
+    Each call must block until its work is done; warm them up before."""
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
+    times: list[list[float]] = [[] for _ in calls]
+    for r in range(repeats):
+        order = range(len(calls)) if r % 2 == 0 else reversed(range(len(calls)))
+        for i in order:
+            start = time.perf_counter()
+            calls[i]()
+            times[i].append(time.perf_counter() - start)
+    return times
+
+
+def paired_ratio(numerator: Sequence[float], denominator: Sequence[float]) -> float:
+    """The median of the ratios of paired measurements (round i of each)."""
+    if len(numerator) != len(denominator) or not numerator:
+        raise ValueError("paired_ratio needs two equally long, non-empty sequences")
+    return statistics.median(a / b for a, b in zip(numerator, denominator, strict=True))
+
+
 def parse_sizes(text: str, what: str = "--n-envs") -> list[int]:
     """'1,16,256' -> [1, 16, 256]; a clear error for anything that is not a positive int."""
     try:

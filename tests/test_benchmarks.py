@@ -228,6 +228,90 @@ def test_plot_writes_png(tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_interleaved_times_alternate_and_pair():
+    """Calls alternate in ABBA order, each program gets `repeats` timings, and the paired
+    ratio is the median of the per-round ratios."""
+    import benchlib
+
+    order = []
+    calls = [lambda: order.append("a"), lambda: order.append("b")]
+    times = benchlib.interleaved_times(calls, 3)
+    assert order == ["a", "b", "b", "a", "a", "b"]
+    assert [len(t) for t in times] == [3, 3] and all(x >= 0 for t in times for x in t)
+    assert benchlib.paired_ratio([2.0, 3.0, 10.0], [1.0, 1.0, 2.0]) == 3.0
+    with pytest.raises(ValueError):
+        benchlib.paired_ratio([1.0], [1.0, 2.0])
+    with pytest.raises(ValueError):
+        benchlib.interleaved_times(calls, 0)
+
+
+def _ceiling_payload(device, fractions):
+    rows = []
+    for n, fraction in fractions:
+        twin = 1000.0 * n
+        rows.append(
+            {
+                "n_envs": n,
+                "rollout_steps": 32768 // n,
+                "preset": {
+                    "world": "lunar_lander_general",
+                    "train": {"steps_per_s": twin * fraction},
+                },
+                "affine": {"world": "affine", "train": {"steps_per_s": twin}},
+                "train_fraction_of_ceiling": fraction,
+            }
+        )
+    return {"benchmark": "ceiling", "machine": {"device_kind": device}, "rows": rows}
+
+
+def test_plot_reads_ceiling_rows(tmp_path):
+    """A ceiling file gives the preset's and the twin's lines, or with --ceiling-fraction
+    one line of fractions per device; other benchmarks are refused in that mode."""
+    import bench_plot
+
+    cpu = _ceiling_payload("cpu", [(1024, 0.3), (32, 0.2)])
+    lines = bench_plot.ceiling_series(cpu)
+    assert lines["lunar_lander_general, cpu"] == [(1024, 307_200.0), (32, 6_400.0)]
+    assert lines["zero-cost twin, cpu"] == [(1024, 1_024_000.0), (32, 32_000.0)]
+    assert bench_plot.fraction_series(cpu) == {"cpu": [(1024, 0.3), (32, 0.2)]}
+    paths = []
+    for name, payload in (("cpu", cpu), ("gpu", _ceiling_payload("NVIDIA H100", [(512, 0.4)]))):
+        paths.append(tmp_path / f"{name}.json")
+        paths[-1].write_text(json.dumps(payload))
+    for extra in ([], ["--ceiling-fraction"]):
+        out = tmp_path / f"ceiling{len(extra)}.png"
+        bench_plot.main([*map(str, paths), "--out", str(out), *extra])
+        assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    world = tmp_path / "world.json"
+    world.write_text(json.dumps({"benchmark": "world_speed", "machine": {}, "rows": []}))
+    with pytest.raises(SystemExit):
+        bench_plot.main([str(world), "--out", str(tmp_path / "x.png"), "--ceiling-fraction"])
+
+
+def test_ceiling_holds_the_batch_with_transitions(tmp_path):
+    """--transitions gives each env count the rollout length that keeps the update's
+    batch fixed; --skip-rollout leaves the rollout-alone rows out rather than faking them;
+    an env count that does not divide the batch is refused."""
+    args = ["--config", "configs/affine_test.yaml", "--n-envs", "4,8", "--transitions", "64"]
+    args += ["--repeats", "1", "--matmul-chain", "5", "--skip-rollout"]
+    args += [x for s in TINY_AFFINE if "rollout_steps" not in s for x in ("--set", s)]
+    payload = run_script("bench_ceiling", args, tmp_path)
+    assert [(r["n_envs"], r["rollout_steps"]) for r in payload["rows"]] == [(4, 16), (8, 8)]
+    for row in payload["rows"]:
+        assert row["preset"]["rollout"] is None and row["rollout_fraction_of_ceiling"] is None
+        assert positive(row["train_fraction_of_ceiling"]) and positive(row["train_fraction_paired"])
+        assert row["preset"]["train"]["steps_per_call"] == 64
+        assert len(row["preset"]["train"]["times_s"]) == len(row["affine"]["train"]["times_s"]) == 1
+    bad = subprocess.run(
+        [sys.executable, str(BENCH / "bench_ceiling.py"), "--n-envs", "3", "--transitions", "64"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert bad.returncode == 2
+    assert "--transitions 64 is not a multiple of env counts [3]" in bad.stderr
+
+
 @pytest.mark.slow  # two child processes compile the trainer: ~40 s
 def test_memory_writes_rows_and_a_fit(tmp_path):
     args = ["--config", "configs/affine_test.yaml", "--n-envs", "4,64"]
