@@ -93,6 +93,7 @@ def main(argv=None):
     ap.add_argument("--velocity-iterations", type=int, default=None)
     ap.add_argument("--position-iterations", type=int, default=None)
     ap.add_argument("--sweep-unroll", type=int, default=None, help="LunarParams.sweep_unroll")
+    ap.add_argument("--position-unroll", type=int, default=None, help="LunarParams.position_unroll")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     params = lunar.LunarParams()
@@ -102,6 +103,8 @@ def main(argv=None):
         params = params.replace(position_iterations=args.position_iterations)
     if args.sweep_unroll is not None:
         params = params.replace(sweep_unroll=args.sweep_unroll)
+    if args.position_unroll is not None:
+        params = params.replace(position_unroll=args.position_unroll)
     lunar.validate_params(params)
     load = os.getloadavg()
     gym_row = bench_gymnasium(args.gym_steps, args.repeats)
@@ -114,7 +117,7 @@ def main(argv=None):
         f"# Lunar Lander env steps/s on {jax.devices()[0].platform} "
         f"({os.cpu_count()} cores, load average {load[0]:.1f}; medians of {args.repeats}), "
         f"solver {params.velocity_iterations}/{params.position_iterations} iterations, "
-        f"sweep_unroll {params.sweep_unroll}"
+        f"sweep_unroll {params.sweep_unroll}, position_unroll {params.position_unroll}"
     )
     print("| envs | steps/s | x gymnasium | compile s |")
     print("|---|---|---|---|")
@@ -135,6 +138,7 @@ def main(argv=None):
                     velocity_iterations=params.velocity_iterations,
                     position_iterations=params.position_iterations,
                     sweep_unroll=params.sweep_unroll,
+                    position_unroll=params.position_unroll,
                     jnp_dtype=str(jnp.float32),
                 ),
                 indent=2,

@@ -149,11 +149,17 @@ class LunarParams:
     # the same arithmetic, in fewer, longer loop iterations (on a GPU each iteration
     # is its own launch of the sweep's kernels)
     sweep_unroll: int = struct.field(pytree_node=False, default=1)
+    # position passes per trip of the early-exit position loop (1 = test the exit after
+    # every pass): passes after the exit leave the bodies as they are, so the result is
+    # Box2D's for any value; on a GPU every trip of a data-dependent loop waits for the
+    # host to read its predicate, so grouping passes trades idle passes for fewer waits
+    position_unroll: int = struct.field(pytree_node=False, default=1)
     block_motor: bool = struct.field(pytree_node=False, default=False)
 
 
 _STATIC_INT_FIELDS = (
     "sweep_unroll",
+    "position_unroll",
     "velocity_iterations",
     "contact_iterations",
     "position_iterations",
@@ -218,6 +224,8 @@ def validate_params(params: LunarParams) -> LunarParams:
         raise ValueError("LunarParams.reset_velocity_iterations must be >= 1")
     if params.sweep_unroll < 1:
         raise ValueError("LunarParams.sweep_unroll must be >= 1")
+    if params.position_unroll < 1:
+        raise ValueError("LunarParams.position_unroll must be >= 1")
     for lo, hi in (("leg0_lower", "leg0_upper"), ("leg1_lower", "leg1_upper")):
         if not np.all(np.asarray(getattr(params, lo)) < np.asarray(getattr(params, hi))):
             raise ValueError(f"LunarParams.{lo} must be < LunarParams.{hi}")

@@ -951,10 +951,11 @@ def _s_joint_position(ca, aa, cb, ab, c, hull_arm, ma, ia, mb, ib):
     return ca, aa, cb, ab, okay
 
 
-def _position_iterations(com, ang, jp, mans, ma, ia, mb, ib, n):
+def _position_iterations(com, ang, jp, mans, ma, ia, mb, ib, n, unroll=1):
     """Box2D's position iterations with its early exit: contacts (if `mans`, per leg a
     list of `_position_consts`), then the joints (leg 1's first), until contacts are
-    within 3 slops and joints within their slops, at most n passes.
+    within 3 slops and joints within their slops, at most n passes; the exit is tested
+    every `unroll` passes (a pass after the exit leaves the bodies unchanged).
 
     com [3, 2], ang [3]. Returns com, ang, solved []."""
     bodies = tuple(((com[b, 0], com[b, 1]), ang[b]) for b in range(3))
@@ -983,7 +984,7 @@ def _position_iterations(com, ang, jp, mans, ma, ia, mb, ib, n):
         )
         return kept, done | okay
 
-    bodies, solved = _loop_until_done(n, one_pass, (bodies, jnp.zeros((), bool)))
+    bodies, solved = _loop_until_done(n, one_pass, (bodies, jnp.zeros((), bool)), unroll)
     com = jnp.asarray([list(b[0]) for b in bodies], F32)
     ang = jnp.stack([b[1] for b in bodies])
     return com, ang, solved
@@ -992,13 +993,18 @@ def _position_iterations(com, ang, jp, mans, ma, ia, mb, ib, n):
 # ----------------------------------------------------------------------------- the step
 
 
-def _loop_until_done(n, body, init):
+def _loop_until_done(n, body, init, unroll=1):
     """Up to n calls of body(i, carry) while carry[-1] (a done flag) is False.
 
     Box2D leaves its position iterations as soon as the constraints are solved; under
-    vmap the batch loops until every env is done (finished envs are masked by body)."""
+    vmap the batch loops until every env is done (finished envs are masked by body).
+    With `unroll` = k > 1 each loop trip makes k calls and the flag is tested between
+    trips: body must leave a done carry unchanged (it does: it masks by the flag), and
+    calls past n are masked here, so the result is the same as for k = 1. (On a GPU a
+    trip of a data-dependent loop waits for the host to read its predicate.)"""
     if n == 0:
         return init
+    k = max(1, min(int(unroll), n))
 
     def cond(ic):
         i, carry = ic
@@ -1006,7 +1012,15 @@ def _loop_until_done(n, body, init):
 
     def step_fn(ic):
         i, carry = ic
-        return i + 1, body(i, carry)
+        if k == 1:
+            return i + 1, body(i, carry)
+        for _ in range(k):
+            new = body(i, carry)
+            if n % k:  # the last trip may run past n: keep the carry there
+                within = i < n
+                new = jax.tree.map(lambda a, b, w=within: jnp.where(w, a, b), new, carry)
+            carry, i = new, i + 1
+        return i, carry
 
     return jax.lax.while_loop(cond, step_fn, (jnp.zeros((), jnp.int32), init))[1]
 
@@ -1044,7 +1058,9 @@ def _step_in_air(bodies, mem, params, vel_iters, pos_iters, unroll):
     vel, w, com, ang = _integrate(bodies, vel, w, dt)
 
     jp = _joint_position_consts(params, new_state, motor_mass)
-    com, ang, solved = _position_iterations(com, ang, jp, None, ma, ia, mb, ib, pos_iters)
+    com, ang, solved = _position_iterations(
+        com, ang, jp, None, ma, ia, mb, ib, pos_iters, params.position_unroll
+    )
     vel, w, sleep_time, asleep = _sleep(vel, w, mem.sleep_time, solved, dt)
     new_mem = mem.replace(
         joint_impulse=impulse,
@@ -1199,7 +1215,9 @@ def step(
     # 5. position constraints, with Box2D's early exit
     jp = _joint_position_consts(params, new_state, motor_mass)
     mans = [[_position_consts(m, leg, slot) for slot in range(N_SLOTS)] for leg in range(2)]
-    com, ang, position_solved = _position_iterations(com, ang, jp, mans, ma, ia, mb, ib, pos_iters)
+    com, ang, position_solved = _position_iterations(
+        com, ang, jp, mans, ma, ia, mb, ib, pos_iters, params.position_unroll
+    )
 
     # 6. sleep
     vel, w, sleep_time, falls_asleep = _sleep(vel, w, mem.sleep_time, position_solved, dt)

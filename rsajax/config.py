@@ -68,11 +68,14 @@ class EnvConfig:
     """Add the lunar fuel term min(0, 0.3*(m_applied-m_pilot) + 0.03*(s_applied-s_pilot))
     to the copilot's reward (lunar worlds only)."""
     solver_unroll: int = 1
-    """Lunar worlds: Box2D solver sweeps per rolled loop iteration
-    (`LunarParams.sweep_unroll`). The same arithmetic for any value (states agree to
+    """Lunar worlds: Box2D solver passes per rolled loop trip, for the velocity sweeps
+    (`LunarParams.sweep_unroll`) and for the early-exit position loop
+    (`LunarParams.position_unroll`, whose exit is then tested every k passes; passes
+    after it change nothing). The same arithmetic for any value (states agree to
     float32 rounding); a pure speed setting. On a GPU the lander's step is bound by the
-    latency of its 240 sequential sweeps, and k sweeps per iteration cut its loop trips
-    k-fold at the price of a longer compile (docs/performance.md); on a CPU leave it 1."""
+    latency of its 240 sequential sweeps, and k passes per trip cut its loop trips
+    k-fold at the price of a longer compile (docs/performance.md); on a CPU leave it 1
+    (there the position loop's grouped passes would be computed for nothing)."""
     reset_pool: int = 0
     """Fresh env states made ahead, per rollout (0: off). With P > 0 each rollout first
     resets P envs at once on fresh keys, and an env that finishes during the rollout

@@ -248,7 +248,8 @@ def make_config_world(env_cfg) -> tuple:
     settings of its params applied (env.solver_unroll), as the trainer steps it."""
     world, world_params = make_world(env_cfg.name)
     if env_cfg.solver_unroll != 1:  # a static field: part of the compiled program
-        world_params = world_params.replace(sweep_unroll=env_cfg.solver_unroll)
+        k = env_cfg.solver_unroll
+        world_params = world_params.replace(sweep_unroll=k, position_unroll=k)
     return world, world_params
 
 

@@ -352,8 +352,9 @@ def test_config_world_carries_the_solver_unroll():
     # the one place the trainer, the sweep and the rollout/ceiling benchmarks get their
     # world from, so a benchmark with --set env.solver_unroll=k steps what training does
     _, params = crppo.make_config_world(C.load(None, ["env.solver_unroll=3"]).env)
-    assert params.sweep_unroll == 3
-    assert crppo.make_config_world(C.load(None, []).env)[1].sweep_unroll == 1
+    assert (params.sweep_unroll, params.position_unroll) == (3, 3)
+    default = crppo.make_config_world(C.load(None, []).env)[1]
+    assert (default.sweep_unroll, default.position_unroll) == (1, 1)
 
 
 @pytest.mark.slow

@@ -324,6 +324,7 @@ def test_geometry_shapes():
         (dict(leg0_lower=1.0), "leg0_lower"),
         (dict(velocity_iterations=0), "velocity_iterations"),
         (dict(sweep_unroll=0), "sweep_unroll"),
+        (dict(position_unroll=0), "position_unroll"),
         (dict(position_iterations=2.5), "position_iterations"),
         (dict(main_engine_power="strong"), "main_engine_power"),
     ],
@@ -359,3 +360,63 @@ def test_sweep_unroll_does_the_same_arithmetic():
     unrolled = np.asarray(jax.jit(lambda: fly(cheap.replace(sweep_unroll=3)))())
     assert np.all(np.isfinite(rolled))
     np.testing.assert_allclose(unrolled, rolled, atol=1e-5)
+
+
+@pytest.mark.parametrize("unroll", [2, 3, 7, 9])
+def test_grouped_position_passes_exit_where_single_passes_do(unroll):
+    """The early-exit loop with k passes per trip stops the carry where k = 1 does: a
+    pass after the done flag changes nothing, and no pass runs past n (7 here, which 2,
+    3 and 9 do not divide)."""
+    from rsajax.envs import lunar_physics as phys
+
+    def body(i, carry):  # counts passes; done once the count reaches `stop`
+        count, stop, done = carry
+        new_count = jnp.where(done, count, count + 1)
+        return new_count, stop, done | (new_count >= stop)
+
+    for stop in (1, 4, 7, 12):
+        init = (jnp.int32(0), jnp.int32(stop), jnp.zeros((), bool))
+        single = phys._loop_until_done(7, body, init)
+        grouped = phys._loop_until_done(7, body, init, unroll)
+        assert int(single[0]) == min(stop, 7)
+        assert [int(x) for x in grouped] == [int(x) for x in single]
+
+
+@pytest.mark.slow  # four world steps compiled into one program: ~2 min on 2 cores
+def test_position_unroll_gives_the_same_states():
+    """Grouping the position passes (LunarParams.position_unroll) leaves every body where
+    single passes leave it. Both steps start from the same state in each step of a flight
+    that lands (the contact position passes run), in one program, so the comparison sees
+    the loop's semantics and not two programs' float rounding; one pass fewer (a
+    wrong exit) is 1e-3 away, far outside the bound."""
+    from rsajax.crppo import scripted_lunar_expert
+
+    cheap = PARAMS.replace(velocity_iterations=6, contact_iterations=6, position_iterations=5)
+    world, _ = make("lunar_lander")
+    expert = scripted_lunar_expert()  # lands, so the legs rest on the ground for a while
+
+    others = [cheap.replace(position_unroll=k) for k in (2, 3)]  # 5 % 2, 5 % 3 != 0
+    others.append(cheap.replace(position_iterations=4))  # a wrong exit, for contrast
+
+    def gaps():
+        def body(state, _):
+            action = expert.act(None, None, state.obs[None], None)[0][0]
+            new = world.step(state, action, cheap)
+            a = new.pipeline_state.bodies
+            gap = []
+            for other in others:
+                b = world.step(state, action, other).pipeline_state.bodies
+                gap.append(
+                    jnp.maximum(jnp.abs(a.com - b.com).max(), jnp.abs(a.angle - b.angle).max())
+                )
+            touching = jnp.any(new.pipeline_state.memory.contact_segment >= 0)
+            return new, (jnp.stack(gap), touching)
+
+        state = world.reset(jax.random.PRNGKey(3), cheap)
+        return jax.lax.scan(body, state, None, length=400)[1]
+
+    gap, touching = jax.jit(gaps)()
+    assert int(touching.sum()) >= 20, "too few steps on the ground: the test lost its point"
+    largest = np.asarray(gap).max(axis=0)
+    assert largest[0] <= 1e-6 and largest[1] <= 1e-6, largest
+    assert largest[2] > 1e-4  # the bound tells a different exit apart
