@@ -62,9 +62,16 @@ elif [ "$PART" = 5 ]; then
     # (about as long at 2048 envs as at 512), so its cost per env step falls with the env
     # count while the update's does not. Training only (--skip-rollout): the rollout-alone
     # programs would double the compile time. Each row's twin is measured in the same call.
-    b bench_ceiling "${LIMIT:-540}" --n-envs "${CEILING_ENVS:-2048,4096,512}" \
-        --transitions 32768 --set ppo.minibatch_size=256 --repeats 2 --skip-rollout \
+    b bench_ceiling "${LIMIT:-400}" --n-envs "${CEILING_ENVS:-2048,4096,512}" \
+        --transitions 32768 --set ppo.minibatch_size=256 --repeats 3 --skip-rollout \
         --set env.solver_unroll="${UNROLL:-8}" --set env.reset_pool="${POOL:-512}"
+    # the world alone with the position loop's exit tested after every pass, then every
+    # 8 passes (env.solver_unroll now sets both; LunarParams.position_unroll)
+    for pu in 1 8; do
+        timeout -k 5 80 python3 bench_lunar_speed.py --sizes 2048 --steps 50 --repeats 3 \
+            --gym-steps 0 --sweep-unroll 8 --position-unroll $pu \
+            --json "$R/lunar_position_unroll_$pu.json" 2>&1 | tail -4
+    done
 elif [ "$PART" = 3 ]; then
     # CEILING_ENVS picks the shapes (default both): 512 is the paper's update as the GPU
     # copilots collect it, 16384 the GPU shape (64 steps, minibatch 65536)
