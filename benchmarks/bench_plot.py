@@ -29,9 +29,16 @@ TITLES = {
 TARGET_FRACTION = 0.6  # issue 8's target share of the zero-cost ceiling
 
 
+def _device(payload: dict) -> str:
+    """The card, or for a CPU its model, as the line's name."""
+    m = payload.get("machine", {})
+    kind = m.get("device_kind", "?")
+    return f"{kind} ({m['cpu_model']})" if kind == "cpu" and m.get("cpu_model") else kind
+
+
 def ceiling_series(payload: dict) -> dict[str, list[tuple[int, float]]]:
     """bench_ceiling rows: the preset's and the twin's training steps/s against envs."""
-    device = payload.get("machine", {}).get("device_kind", "?")
+    device = _device(payload)
     lines: dict[str, list[tuple[int, float]]] = defaultdict(list)
     for row in payload.get("rows", []):
         for part, name in (("preset", None), ("affine", "zero-cost twin")):
@@ -45,13 +52,16 @@ def ceiling_series(payload: dict) -> dict[str, list[tuple[int, float]]]:
 
 
 def fraction_series(payload: dict) -> dict[str, list[tuple[int, float]]]:
-    """bench_ceiling rows: the preset's training fraction of its ceiling against envs."""
-    device = payload.get("machine", {}).get("device_kind", "?")
-    points = [
-        (int(r["n_envs"]), float(r["train_fraction_of_ceiling"]))
-        for r in payload.get("rows", [])
-        if r.get("train_fraction_of_ceiling") is not None
-    ]
+    """bench_ceiling rows: the preset's training fraction of its ceiling against envs,
+    the median of paired calls where the file has it, else the ratio of the medians."""
+    device = _device(payload)
+    points = []
+    for r in payload.get("rows", []):
+        fraction = r.get("train_fraction_paired")
+        if fraction is None:
+            fraction = r.get("train_fraction_of_ceiling")
+        if fraction is not None:
+            points.append((int(r["n_envs"]), float(fraction)))
     return {device: points} if points else {}
 
 

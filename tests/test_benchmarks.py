@@ -274,6 +274,8 @@ def test_plot_reads_ceiling_rows(tmp_path):
     assert lines["lunar_lander_general, cpu"] == [(1024, 307_200.0), (32, 6_400.0)]
     assert lines["zero-cost twin, cpu"] == [(1024, 1_024_000.0), (32, 32_000.0)]
     assert bench_plot.fraction_series(cpu) == {"cpu": [(1024, 0.3), (32, 0.2)]}
+    cpu["rows"][0]["train_fraction_paired"] = 0.25  # preferred where the run paired calls
+    assert bench_plot.fraction_series(cpu) == {"cpu": [(1024, 0.25), (32, 0.2)]}
     paths = []
     for name, payload in (("cpu", cpu), ("gpu", _ceiling_payload("NVIDIA H100", [(512, 0.4)]))):
         paths.append(tmp_path / f"{name}.json")
