@@ -100,7 +100,8 @@ def main(argv=None) -> int:
     if args.ceiling_fraction and kinds != {"ceiling"}:
         ap.error(f"--ceiling-fraction reads bench_ceiling JSON only, got {sorted(map(str, kinds))}")
     fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
-    for payload in payloads:
+    used: set[str] = set()
+    for path, payload in zip(args.json, payloads, strict=True):
         if args.ceiling_fraction:
             lines = fraction_series(payload)
         elif payload.get("benchmark") == "ceiling":
@@ -108,6 +109,9 @@ def main(argv=None) -> int:
         else:
             lines = series(payload)
         for label, points in lines.items():
+            if label in used:  # two files from the same kind of device: name the file
+                label = f"{label} ({Path(path).stem})"
+            used.add(label)
             points.sort()
             ax.plot([n for n, _ in points], [s for _, s in points], "o-", label=label)
     ax.set_xscale("log", base=2)
