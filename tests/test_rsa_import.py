@@ -77,6 +77,65 @@ def np_td3(x, state):
     return np.tanh(np_linear(h, state, "base.dist.linear"))
 
 
+UNIT_ROUNDOFF = float(np.finfo(np.float32).eps) / 2  # 2**-24, round to nearest
+
+
+def as64(state):
+    return {k: np.asarray(v, np.float64) for k, v in state.items()}
+
+
+def rounding_bound(x, state, prefixes):
+    """First-order bound [n, out] on the float32 rounding error of a ReLU MLP's outputs
+    (hidden layers `prefixes[:-1]` with ReLU, then the head), from the exact activations:
+    a layer's error is at most gamma_n (|W| |h| + |b|), n its inputs plus its bias and
+    gamma_n = n u / (1 - n u) (u = 2**-24, Higham's bound for a dot product), plus |W|
+    times the error it was given. ReLU, clip and tanh are
+    1-Lipschitz, so the bound holds after them. Two float32 forwards that sum in
+    different orders (XLA's and numpy's matmuls, which differ between CPUs) may each be
+    this far from the exact result, so each is compared with the float64 forward."""
+    h = np.asarray(x, np.float64)
+    bound = np.zeros_like(h)
+    for i, p in enumerate(prefixes):
+        w = np.asarray(state[f"{p}.weight"], np.float64)
+        b = np.asarray(state[f"{p}.bias"], np.float64)
+        n_u = (w.shape[1] + 1) * UNIT_ROUNDOFF
+        gamma = n_u / (1.0 - n_u)
+        bound = gamma * (np.abs(h) @ np.abs(w).T + np.abs(b)) + bound @ np.abs(w).T
+        h = h @ w.T + b
+        if i < len(prefixes) - 1:
+            h = np.maximum(h, 0.0)
+    return bound
+
+
+def assert_within_rounding(actual, exact, bound):
+    err = np.abs(np.asarray(actual, np.float64) - np.asarray(exact, np.float64))
+    bound = np.broadcast_to(bound, err.shape)
+    worst = np.unravel_index(np.argmax(err - bound), err.shape)
+    assert np.all(err <= bound), (
+        f"error {err[worst]:.3g} at {worst} exceeds float32's rounding bound {bound[worst]:.3g}"
+    )
+
+
+def gaussian_bounds(x, state, base=""):
+    body = [f"{base}fc1", f"{base}fc2"]
+    return (
+        rounding_bound(x, state, body + [f"{base}dist.fc_mean"]),
+        rounding_bound(x, state, body + [f"{base}dist.fc_logstd"]),
+    )
+
+
+def value_bound(x, state):
+    return rounding_bound(x, state, ["base.vf_fc1", "base.vf_fc2", "base.vf_out"])[:, 0]
+
+
+def assert_gaussian_forward(mean, log_std, x, state, base=""):
+    """(mean, log_std) of a float32 forward against the float64 reference forward."""
+    exact_mean, exact_log_std = np_gaussian(x.astype(np.float64), as64(state), base)
+    mean_bound, log_std_bound = gaussian_bounds(x, state, base)
+    assert_within_rounding(mean, exact_mean, mean_bound)
+    assert_within_rounding(log_std, exact_log_std, log_std_bound)
+
+
 def inputs(n_in, seed=0, n=64):
     # Normalised inputs: mostly within a few units, some far out to reach the clamps.
     rng = np.random.default_rng(seed)
@@ -250,9 +309,12 @@ def test_bc_files_key_sets_and_forward(pattern):
 
         x = inputs(n_in, seed=len(str(path)))
         mean, log_std = GaussianPolicy(n_act).apply(params, x)
-        ref_mean, ref_log_std = np_gaussian(x, state)
-        np.testing.assert_allclose(mean, ref_mean, atol=1e-5, rtol=1e-5)
-        np.testing.assert_allclose(log_std, ref_log_std, atol=1e-5, rtol=1e-5)
+        assert_gaussian_forward(mean, log_std, x, state)
+    # the bound is tight enough to see a bias off by 1e-3
+    off = dict(state, **{"dist.fc_mean.bias": state["dist.fc_mean.bias"] + 1e-3})
+    exact_off = np_gaussian(x.astype(np.float64), as64(off))[0]
+    with pytest.raises(AssertionError, match="rounding bound"):
+        assert_within_rounding(mean, exact_off, gaussian_bounds(x, state)[0])
 
 
 @needs_release
@@ -267,7 +329,11 @@ def test_lunar_expert_forward():
     }
     params = rsa.load_lunar_expert(path)
     x = inputs(9, seed=1)
-    np.testing.assert_allclose(TanhPolicy(2).apply(params, x), np_td3(x, ckpt["pi"]), atol=1e-5)
+    pi = ckpt["pi"]
+    bound = rounding_bound(x, pi, ["base.fc1", "base.fc2", "base.dist.linear"])
+    assert_within_rounding(
+        TanhPolicy(2).apply(params, x), np_td3(x.astype(np.float64), as64(pi)), bound
+    )
 
 
 @needs_release
@@ -281,10 +347,9 @@ def test_drone_expert_forward():
     assert rsa.load_drone_expert(path)["params"].keys() == policy["params"].keys()
     x = inputs(15, seed=2)
     mean, log_std = GaussianPolicy(4).apply(policy, x)
-    ref_mean, ref_log_std = np_gaussian(x, state, "base.")
-    np.testing.assert_allclose(mean, ref_mean, atol=1e-5, rtol=1e-5)
-    np.testing.assert_allclose(log_std, ref_log_std, atol=1e-5, rtol=1e-5)
-    np.testing.assert_allclose(ValueNet().apply(value, x), np_value(x, state), atol=1e-4, rtol=1e-5)
+    assert_gaussian_forward(mean, log_std, x, state, "base.")
+    exact_value = np_value(x.astype(np.float64), as64(state))
+    assert_within_rounding(ValueNet().apply(value, x), exact_value, value_bound(x, state))
 
 
 @needs_release
@@ -300,11 +365,10 @@ def test_copilot_forward_and_lambda(world):
     assert copilot["lambda_param"] == pytest.approx(float(ckpt["lambda_"][0]))
     x = inputs(n_in, seed=3)
     mean, log_std = GaussianPolicy(n_act).apply(copilot["policy"], x)
-    ref_mean, ref_log_std = np_gaussian(x, ckpt["pi"], "base.")
-    np.testing.assert_allclose(mean, ref_mean, atol=1e-5, rtol=1e-5)
-    np.testing.assert_allclose(log_std, ref_log_std, atol=1e-5, rtol=1e-5)
+    assert_gaussian_forward(mean, log_std, x, ckpt["pi"], "base.")
     v = ValueNet().apply(copilot["value"], x)
-    np.testing.assert_allclose(v, np_value(x, ckpt["pi"]), atol=1e-4, rtol=1e-5)
+    exact_value = np_value(x.astype(np.float64), as64(ckpt["pi"]))
+    assert_within_rounding(v, exact_value, value_bound(x, ckpt["pi"]))
 
 
 @needs_release
@@ -362,9 +426,7 @@ def test_written_bc_file_loads_and_matches_numpy(tmp_path):
     params = rsa.load_bc_pilot(path, world="drone")
     x = inputs(15)
     mean, log_std = GaussianPolicy(4).apply(params, x)
-    ref_mean, ref_log_std = np_gaussian(x, state)
-    np.testing.assert_allclose(mean, ref_mean, atol=1e-5, rtol=1e-5)
-    np.testing.assert_allclose(log_std, ref_log_std, atol=1e-5, rtol=1e-5)
+    assert_gaussian_forward(mean, log_std, x, state)
 
 
 @pytest.mark.parametrize(
