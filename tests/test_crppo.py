@@ -331,7 +331,11 @@ def test_stagger_start_spreads_the_first_time_limits():
     assert len(np.unique(steps)) > 40  # 64 draws from 200 values
 
 
-@pytest.mark.parametrize("world_name", ["lunar_lander_general", "drone_stabilizer", "affine"])
+# the lander's case compiles its step for 30 s: slow suite (the default suite's 15 minutes)
+@pytest.mark.parametrize(
+    "world_name",
+    [pytest.param("lunar_lander_general", marks=pytest.mark.slow), "drone_stabilizer", "affine"],
+)
 def test_elapsed_steps_truncate_that_much_sooner(world_name):
     from rsajax.envs import core, make
 

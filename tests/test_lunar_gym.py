@@ -99,7 +99,8 @@ def _our_bodies(state, params):
     return jnp.concatenate([hull] + legs)
 
 
-@pytest.mark.parametrize("seed", [3, 11])
+# seed 11 in the slow suite, to keep the default suite within its 15 minutes
+@pytest.mark.parametrize("seed", [3, pytest.param(11, marks=pytest.mark.slow)])
 def test_free_flight_matches_gymnasium(seed):
     assert ENV_ID in gym.registry, f"{ENV_ID} missing from gymnasium {gym.__version__}"
     env = gym.make(ENV_ID).unwrapped

@@ -57,7 +57,11 @@ def _rollout(world):
     return jax.jit(run)
 
 
-@pytest.mark.parametrize("world", [lunar.LUNAR_LANDER, lunar.LUNAR_REACHER])
+# the reacher shares the lander's physics; it runs in the slow suite to keep the default
+# suite within its 15 minutes on a slow 2-core host
+@pytest.mark.parametrize(
+    "world", [lunar.LUNAR_LANDER, pytest.param(lunar.LUNAR_REACHER, marks=pytest.mark.slow)]
+)
 @settings(max_examples=6, deadline=None, derandomize=True)
 @given(data=st.data())
 def test_extreme_actions_keep_state_finite(world, data):

@@ -287,6 +287,7 @@ def test_autoreset_draws_fresh_episodes():
     assert not np.array_equal(np.asarray(s1.info["rng"]), np.asarray(s2.info["rng"]))
 
 
+@pytest.mark.slow  # 30 s of compiling; the trainer's tests jit, vmap and scan the lander too
 def test_jit_vmap_scan_rollout():
     n, t = 3, 6
     keys = jax.random.split(jax.random.PRNGKey(12), n)
