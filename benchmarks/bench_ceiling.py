@@ -195,10 +195,11 @@ def _steps_per_call(row: dict) -> int:
 
 
 def _timed_pair(prepared: dict, repeats: int) -> dict:
-    """{name: row} from {name: (call, row)} prepared programs timed in alternation."""
+    """{name: row} from {name: (call, row)} prepared programs timed in alternation; each
+    row also keeps its unrounded seconds under "_seconds" for the paired ratio."""
     names = list(prepared)
     times = benchlib.interleaved_times([prepared[k][0] for k in names], repeats)
-    return {k: prepared[k][1](t) for k, t in zip(names, times, strict=True)}
+    return {k: dict(prepared[k][1](t), _seconds=t) for k, t in zip(names, times, strict=True)}
 
 
 def main(argv=None) -> int:
@@ -288,8 +289,9 @@ def main(argv=None) -> int:
             # steps per call on both sides, so a ratio of seconds is one of steps/s)
             p, t = timed["preset"], timed["affine"]
             row[f"{part}_fraction_of_ceiling"] = p["steps_per_s"] / t["steps_per_s"]
+            t_seconds, p_seconds = t.pop("_seconds"), p.pop("_seconds")
             if _steps_per_call(p) == _steps_per_call(t):
-                row[f"{part}_fraction_paired"] = benchlib.paired_ratio(t["times_s"], p["times_s"])
+                row[f"{part}_fraction_paired"] = benchlib.paired_ratio(t_seconds, p_seconds)
         rows.append(row)
         benchlib.write_json(args.json, "ceiling", m, False, overrides=args.set, rows=rows)
 

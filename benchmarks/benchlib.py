@@ -118,13 +118,7 @@ def machine_line(m: dict[str, Any]) -> str:
 def median_time(call: Callable[[], Any], repeats: int) -> tuple[float, list[float]]:
     """(median seconds, all seconds) of `repeats` calls of `call`, which must block until
     its work is done (e.g. end in jax.block_until_ready)."""
-    if repeats < 1:
-        raise ValueError(f"repeats must be >= 1, got {repeats}")
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        call()
-        times.append(time.perf_counter() - start)
+    times = interleaved_times([call], repeats)[0]
     return statistics.median(times), times
 
 
