@@ -49,7 +49,12 @@ class ToyWorld:
         return ToyParams()
 
     def _state(self, x, steps, rng, reward, done, success, crash, timeout):
-        obs = jnp.zeros(31, jnp.float32).at[0].set(x).at[1].set(jnp.float32(steps))
+        # obs[1] is the elapsed fraction of the episode, so a recording normalised as lunar
+        # data stays within a few std of the lander's own observations (obs[1] is its y,
+        # mean 0.70, std 0.50): the raw step count reached 31 std, where BC's
+        # maximum-likelihood fit diverged for 3 keys in 4 and the BC test passed by luck.
+        elapsed = jnp.float32(steps) / jnp.float32(ToyParams().max_steps)
+        obs = jnp.zeros(31, jnp.float32).at[0].set(x).at[1].set(elapsed)
         info = {
             "rng": rng,
             "steps": steps,
@@ -322,8 +327,13 @@ def test_recorded_folder_trains_a_bc_pilot(tmp_path):
     folder = tmp_path / "demos"
     recorder = play.EpisodeRecorder(folder, "lunar_toy", pilot_name="tester")
     loop = play.PlayLoop(toy_stepper(), 4, end_hold_s=0.0, auto_start=True, on_episode_end=recorder)
-    while not loop.finished:  # a constant demonstrator: a = (0.6, -0.3) every step
-        loop.tick(np.array([0.6, -0.3], np.float32))
+    # A steady demonstrator with a hand's tremor: a = (0.6, -0.3) + N(0, 0.02^2) per step.
+    # Without the tremor every action is the same and maximum likelihood is degenerate
+    # (the std is driven towards the -20 clip and the mean oscillates: its worst error
+    # over 12 keys was 0.094); with it the fit is well posed (worst 0.042 over 12 keys).
+    tremor = np.random.default_rng(0)
+    while not loop.finished:
+        loop.tick((np.array([0.6, -0.3]) + 0.02 * tremor.standard_normal(2)).astype(np.float32))
         if loop.phase is play.Phase.ENDED:
             loop.press_start()
     models = bc.train_bc_folder(folder, tmp_path / "models", jax.random.PRNGKey(0), epochs=300)
@@ -336,8 +346,10 @@ def test_recorded_folder_trains_a_bc_pilot(tmp_path):
     obs = bc.read_demonstrations(folder)["tester"][0].obs
     mean, scale = obs_normalisation("lunar")
     x = (obs[:, :9] - mean[:9]) / scale[:9]
-    action_mean, _ = GaussianPolicy(2).apply(trees["policy"], jnp.asarray(x, jnp.float32))
+    action_mean, log_std = GaussianPolicy(2).apply(trees["policy"], jnp.asarray(x, jnp.float32))
     np.testing.assert_allclose(np.asarray(action_mean), np.tile([0.6, -0.3], (len(x), 1)), atol=0.1)
+    # ... and its spread is the person's tremor, within a factor of two.
+    assert np.all((np.exp(log_std) > 0.01) & (np.exp(log_std) < 0.04)), np.exp(log_std)
 
 
 @pytest.mark.slow
