@@ -28,6 +28,7 @@ __all__ = [
     "ConfigError",
     "EnvConfig",
     "PilotConfig",
+    "CopilotConfig",
     "PPOConfig",
     "LagrangeConfig",
     "LogConfig",
@@ -39,8 +40,10 @@ __all__ = [
     "validate",
     "save",
     "derived",
+    "accelerator_overrides",
     "check_device_split",
     "SweepConfig",
+    "SweepVariant",
     "SWEEPABLE_KEYS",
     "load_sweep",
 ]
@@ -96,7 +99,10 @@ class PilotConfig:
     """Surrogate: "expert", "laggy", "noisy", "imitation", or "zero" (always acts 0)."""
     source: str = "release"
     """Where the expert / BC models come from: "release" (the paper's .pt files under
-    `release_dir`) or "scripted" (the project's built-in pilot, no files needed)."""
+    `release_dir`), "project" (this project's own expert, trained with Brax's PPO and
+    shipped in models/experts/: lunar_lander.npz, drone_reacher.npz) or "scripted" (a
+    hand-written controller, lunar only). "project" and "scripted" need no files beside
+    the repository."""
     release_dir: str = "../shared/rsa_release"
     """Folder of the paper's release; relative paths are tried from the working
     directory, then from the repository root."""
@@ -110,6 +116,26 @@ class PilotConfig:
     """Imitation pilot: the BC models (person names as in the release, e.g. "bc0") the
     surrogate is built from; empty: all of them. Training on some people and scoring
     on the others (`rsajax.evaluate --pilot-models-include`) tests unseen pilots."""
+    shared_draws: bool = False
+    """Draw the surrogate's randomness once per step for the whole batch of envs, as the
+    original code did: the noisy pilot's coin (every env random, or none), the laggy
+    pilot's repeat coin, the imitation pilot's switch and model (one model flies every
+    env). With it the laggy pilot's held action and the imitation pilot's model also
+    carry over an episode's end, as in the original. false (default): independent draws
+    per env, re-initialised at every reset; per env both give the same marginal process,
+    but shared draws correlate the envs of one batch."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CopilotConfig:
+    """What the copilot sees."""
+
+    sees_goal: bool = False
+    """Feed the copilot's policy and value nets the goal entries of the observation (lunar:
+    index 8, the pad's x; drone: the target vector). The paper calls its copilot
+    goal-agnostic, but the original lunar training fed it the whole observation, goal
+    included (spec-training.md); true reproduces that. false (default): the goal entries
+    are held at the normalisation mean, and the exported copilot has no inputs for them."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,15 +154,27 @@ class PPOConfig:
     """GAE lambda."""
     clip: float = 0.2
     """PPO ratio clip; the value loss is clipped by the same amount (see clip_value_loss)."""
+    time_limit: str = "bootstrap"
+    """What the value targets do at a time-limit end. "bootstrap" (default): the episode was
+    cut, not finished, so the target adds gamma * V(final observation, the pilot's action
+    there). "terminal": nothing follows it, as after a crash (the original code's
+    behaviour: its rollout masked the bootstrap after any end, time limits included)."""
+    loss_form: str = "scaled"
+    """How the value and entropy terms enter the copilot's loss. "scaled" (default): inside
+    the multiplier's factor, (penalty + lambda (L_surr + vf L_value - ent H)) / (1 +
+    lambda). "separate" (the original code): (penalty + lambda L_surr) / (1 + lambda) +
+    vf L_value - ent H. The value net is a separate MLP, so for it the two differ by the
+    factor lambda / (1 + lambda) (and through the shared gradient-norm clip); the entropy
+    bonus's weight against the residual penalty differs by the same factor."""
     clip_value_loss: bool = True
     """Clip the value loss by `clip` around the rollout's values (paper: yes). The clip
     lets a value move by at most `clip` per rollout: the paper's 3052 rollouts absorb
     that, a wide GPU run of 100-200 big rollouts may not (returns are ~100 in size), so
     the GPU runs of docs/training.md turn it off."""
     ent_coef: float = 0.01
-    """Entropy bonus coefficient inside L_PPO."""
+    """Entropy bonus coefficient (where it enters: `loss_form`)."""
     vf_coef: float = 0.5
-    """Value-loss coefficient inside L_PPO."""
+    """Value-loss coefficient (where it enters: `loss_form`)."""
     max_grad_norm: float = 0.5
     """Global gradient-norm clip of the copilot's (policy + value) gradient."""
     lr: float = 1e-3
@@ -166,8 +204,9 @@ class LagrangeConfig:
     """"lagrangian" (softplus parameter trained by Adam, the paper), "pid" (Stooke et
     al. 2020 PID Lagrangian) or "fixed" (lambda stays at `init`)."""
     init: float = 20.0
-    """Initial lambda (paper: 20 lunar, 10 drone); the parameter is stored as this value
-    itself when >= 10, else as its inverse softplus."""
+    """Initial lambda (the original configs: lunar imitation 20, lunar laggy and noisy 10,
+    drone 10); the parameter is stored as this value itself when >= 10, else as its
+    inverse softplus."""
     lr: float = 1e-3
     """Adam learning rate of the lambda parameter (paper: 3e-3 BC pilots, 1e-3 laggy/noisy)."""
     threshold: float = -50.0
@@ -222,28 +261,60 @@ class TrainConfig:
     """The training world."""
     pilot: PilotConfig = dataclasses.field(default_factory=PilotConfig)
     """The surrogate pilot."""
+    copilot: CopilotConfig = dataclasses.field(default_factory=CopilotConfig)
+    """The copilot's inputs."""
     ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
     """PPO settings."""
     lagrange: LagrangeConfig = dataclasses.field(default_factory=LagrangeConfig)
     """Lagrange multiplier settings."""
     log: LogConfig = dataclasses.field(default_factory=LogConfig)
     """Driver settings (logging, checkpoints)."""
+    on_accelerator: tuple[str, ...] = ()
+    """KEY=VALUE overrides that `python -m rsajax.train` applies when it finds an
+    accelerator (JAX's default backend is not the CPU), before the command line's
+    `--set`: a preset can keep the paper's shape on a CPU and name a GPU-sized collection
+    here. The config saved with the run is the one that ran (these applied). A run
+    started on an accelerator therefore resumes only on one (and a CPU run on a CPU):
+    the checkpoint's config would differ. `--cpu-settings` ignores them."""
 
 
 # Keys in which the members of one sweep may differ: the trainer reads them from the
-# train state (rsajax.crppo.Hyper) or the pilot union, so one compile serves all members.
+# train state (rsajax.crppo.Hyper) or the pilot union (any pilot.* key: each distinct
+# pilot section is a member of the union), so one compile serves all members.
 SWEEPABLE_KEYS = (
     "seed",
     "pilot.kind",
+    "pilot.source",
+    "pilot.release_dir",
     "pilot.p_repeat",
     "pilot.p_noise",
     "pilot.p_switch",
     "pilot.bc_models",
+    "pilot.shared_draws",
+    "copilot.sees_goal",
     "lagrange.threshold",
     "lagrange.lr",
+    "lagrange.init",
     "ppo.lr",
     "ppo.ent_coef",
+    "ppo.gamma",
+    "ppo.time_limit",
+    "ppo.loss_form",
 )
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepVariant:
+    """One arm of a sweep: a preset with overrides of its own, under a name of its own."""
+
+    preset: str = ""
+    """The preset (YAML file; a relative path is read from the sweep file's folder)."""
+    name: str = ""
+    """The arm's name; its runs are <name>_s<seed>. Empty: the preset's file stem."""
+    set: tuple[str, ...] = ()
+    """KEY=VALUE overrides of this arm, applied after the sweep's own `set`."""
+    seeds: tuple[int, ...] = ()
+    """This arm's seeds; empty: the sweep's `seeds`."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -258,6 +329,9 @@ class SweepConfig:
     """Seeds: every member is trained once per seed; the presets' own seeds are replaced."""
     set: tuple[str, ...] = ()
     """KEY=VALUE overrides applied to every member, as `--set` of rsajax.train."""
+    variants: tuple[SweepVariant, ...] = ()
+    """Further arms, each a preset with its own overrides and name (an ablation grid);
+    their runs follow the members' runs. The same agreement rule applies to them."""
 
 
 # ----------------------------------------------------------------------------- dict I/O
@@ -382,9 +456,14 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
 
 
 def load(
-    path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()
+    path: str | Path | None = None,
+    overrides: list[str] | tuple[str, ...] = (),
+    accelerator: bool = False,
 ) -> TrainConfig:
-    """Read a YAML preset (or the defaults when `path` is None), apply overrides, validate."""
+    """Read a YAML preset (or the defaults when `path` is None), apply overrides, validate.
+
+    With `accelerator` the preset's `on_accelerator` overrides are applied first (see
+    TrainConfig.on_accelerator); `overrides` always come last."""
     data: dict = {}
     if path is not None:
         path = Path(path)
@@ -399,8 +478,17 @@ def load(
         if not isinstance(loaded, dict):
             raise ConfigError(f"config file {path}: expected a mapping at the top level")
         data = loaded
+    if accelerator:
+        # the preset's, or one given on the command line (applied after the preset's)
+        given = _from_dict(TrainConfig, apply_overrides(data, list(overrides)))
+        data = apply_overrides(data, list(given.on_accelerator))
     data = apply_overrides(data, list(overrides))
     return from_dict(data)
+
+
+def accelerator_overrides(config: TrainConfig) -> tuple[str, ...]:
+    """The `on_accelerator` entries of a config (what `load(..., accelerator=True)` adds)."""
+    return tuple(config.on_accelerator)
 
 
 def save(config: TrainConfig, path: str | Path) -> None:
@@ -423,8 +511,10 @@ def save(config: TrainConfig, path: str | Path) -> None:
 # ----------------------------------------------------------------------------- validation
 
 PILOT_KINDS = ("expert", "laggy", "noisy", "imitation", "zero")
-PILOT_SOURCES = ("release", "scripted")
+PILOT_SOURCES = ("release", "project", "scripted")
 LAGRANGE_METHODS = ("lagrangian", "pid", "fixed")
+TIME_LIMITS = ("bootstrap", "terminal")
+LOSS_FORMS = ("scaled", "separate")
 MAX_STEPS = 2**31 - 1
 
 
@@ -437,9 +527,25 @@ def _finite(x: float) -> bool:
     return math.isfinite(x)
 
 
-def validate(config: TrainConfig) -> None:
-    """Raise `ConfigError` naming the first bad key; pure checks, no files touched."""
+def validate(config: TrainConfig, _with_accelerator: bool = True) -> None:
+    """Raise `ConfigError` naming the first bad key; pure checks, no files touched.
+
+    The `on_accelerator` entries are checked too (each must be a KEY=VALUE of a known key,
+    and the config with them applied must be valid), so a bad entry is found on a CPU."""
     c = config
+    if _with_accelerator and c.on_accelerator:
+        for i, item in enumerate(c.on_accelerator):
+            key = item.split("=", 1)[0].strip()
+            _require(
+                not key.startswith("on_accelerator"),
+                f"on_accelerator[{i}]",
+                "cannot set on_accelerator itself",
+            )
+        try:
+            applied = _from_dict(TrainConfig, apply_overrides(to_dict(c), list(c.on_accelerator)))
+            validate(applied, _with_accelerator=False)
+        except ConfigError as err:
+            raise ConfigError(f"on_accelerator: {err}") from err
     _require(0 <= c.seed < 2**63, "seed", f"must be in [0, 2**63), got {c.seed}")
     _require(c.total_steps > 0, "total_steps", f"must be > 0, got {c.total_steps}")
     # env steps are counted in int32 inside the jitted trainer: larger step counts would
@@ -483,6 +589,12 @@ def validate(config: TrainConfig) -> None:
         "pilot.source",
         f"must be one of {PILOT_SOURCES}, got {p.source!r}",
     )
+    _require(
+        not p.shared_draws or p.kind in ("laggy", "noisy", "imitation"),
+        "pilot.shared_draws",
+        f"only the laggy, noisy and imitation surrogates draw anything; {p.kind!r} has no "
+        "draws to share (set false)",
+    )
     for name in ("p_repeat", "p_noise", "p_switch"):
         v = getattr(p, name)
         _require(0.0 <= v <= 1.0, f"pilot.{name}", f"must be a probability in [0, 1], got {v}")
@@ -501,6 +613,16 @@ def validate(config: TrainConfig) -> None:
     for name in ("gamma", "gae_lambda"):
         v = getattr(o, name)
         _require(0.0 <= v <= 1.0, f"ppo.{name}", f"must be in [0, 1], got {v}")
+    _require(
+        o.time_limit in TIME_LIMITS,
+        "ppo.time_limit",
+        f"must be one of {TIME_LIMITS}, got {o.time_limit!r}",
+    )
+    _require(
+        o.loss_form in LOSS_FORMS,
+        "ppo.loss_form",
+        f"must be one of {LOSS_FORMS}, got {o.loss_form!r}",
+    )
     _require(0.0 < o.clip < 1.0 or o.clip == 0.0, "ppo.clip", f"must be in [0, 1), got {o.clip}")
     for name in ("ent_coef", "vf_coef", "huber_delta"):
         v = getattr(o, name)
@@ -522,7 +644,12 @@ def validate(config: TrainConfig) -> None:
     )
     _require(o.lr_decay_every >= 1, "ppo.lr_decay_every", f"must be >= 1, got {o.lr_decay_every}")
     _require(o.warmup_steps >= 0, "ppo.warmup_steps", f"must be >= 0, got {o.warmup_steps}")
-    _require(len(o.hidden) >= 1, "ppo.hidden", "needs at least one layer")
+    _require(
+        len(o.hidden) == 2,
+        "ppo.hidden",
+        f"the copilot's policy and value MLPs have two hidden layers (the released layout); "
+        f"got {len(o.hidden)} widths {list(o.hidden)}",
+    )
     for i, h in enumerate(o.hidden):
         _require(h >= 1, f"ppo.hidden[{i}]", f"must be >= 1, got {h}")
 
@@ -603,9 +730,10 @@ def _flat(data: dict, prefix: str = "") -> dict[str, Any]:
 def load_sweep(
     path: str | Path, overrides: list[str] | tuple[str, ...] = ()
 ) -> tuple[SweepConfig, list[tuple[str, TrainConfig]]]:
-    """Read a sweep file; return it and its runs as (name, config), members x seeds in that
-    order, name = the member preset's file stem + "_s" + seed. `overrides` are applied to
-    every member after the sweep's own `set`. Refuses (ConfigError, naming the key and
+    """Read a sweep file; return it and its runs as (name, config): members x seeds in that
+    order, then each variant x its seeds; name = the member preset's file stem (or the
+    variant's name) + "_s" + seed. `overrides` are applied to every run after the sweep's
+    own `set` and the variant's. Refuses (ConfigError, naming the key and
     the members) members that differ outside SWEEPABLE_KEYS, and n_devices other than 1
     (a sweep's members share one device; split the sweep over processes instead)."""
     path = Path(path)
@@ -618,24 +746,41 @@ def load_sweep(
     if not isinstance(loaded, dict):
         raise ConfigError(f"sweep file {path}: expected a mapping at the top level")
     sweep = _from_dict(SweepConfig, loaded)
-    if not sweep.members:
-        raise ConfigError(f"sweep file {path}: members: needs at least one preset")
+    if not sweep.members and not sweep.variants:
+        raise ConfigError(f"sweep file {path}: members: needs at least one preset (or variants)")
     if not sweep.seeds:
         raise ConfigError(f"sweep file {path}: seeds: needs at least one seed")
     if len(set(sweep.seeds)) != len(sweep.seeds):
         raise ConfigError(f"sweep file {path}: seeds: {list(sweep.seeds)} repeats a seed")
-    stems = [Path(m).stem for m in sweep.members]
+    # (arm name, preset path as written, the arm's own overrides, seeds)
+    arms = [(Path(m).stem, m, (), sweep.seeds) for m in sweep.members]
+    for i, variant in enumerate(sweep.variants):
+        if not variant.preset:
+            raise ConfigError(f"sweep file {path}: variants[{i}].preset: names no preset")
+        seeds = variant.seeds or sweep.seeds
+        if len(set(seeds)) != len(seeds):
+            raise ConfigError(
+                f"sweep file {path}: variants[{i}].seeds: {list(seeds)} repeats a seed"
+            )
+        name = variant.name or Path(variant.preset).stem
+        if not re.fullmatch(r"[A-Za-z0-9._-]+", name):
+            raise ConfigError(
+                f"sweep file {path}: variants[{i}].name: {name!r} must be letters, digits, "
+                "'.', '_' or '-' (it names the run's folder)"
+            )
+        arms.append((name, variant.preset, tuple(variant.set), seeds))
+    stems = [arm[0] for arm in arms]
     if len(set(stems)) != len(stems):
-        raise ConfigError(f"sweep file {path}: members: two presets share a file name {stems}")
+        raise ConfigError(f"sweep file {path}: two arms share a name {stems}")
     runs: list[tuple[str, TrainConfig]] = []
-    for member, stem in zip(sweep.members, stems, strict=True):
+    for stem, member, own, seeds in arms:
         preset = Path(member) if Path(member).is_absolute() else path.parent / member
-        for seed in sweep.seeds:
-            sets = list(sweep.set) + list(overrides) + [f"seed={seed}"]
+        for seed in seeds:
+            sets = list(sweep.set) + list(own) + list(overrides) + [f"seed={seed}"]
             try:
                 config = load(preset, sets)
             except ConfigError as err:
-                raise ConfigError(f"sweep member {member}: {err}") from err
+                raise ConfigError(f"sweep member {stem} ({member}): {err}") from err
             runs.append((f"{stem}_s{seed}", config))
     first_name, first = runs[0]
     reference = _flat(to_dict(first))

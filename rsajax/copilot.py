@@ -8,10 +8,18 @@ normalisation, whether the goal entries are dropped), so the contract's
 
 needs nothing else; the applied action is clip(pilot_action + residual, -1, 1).
 
-The project's own copilots never see goal information: the world's GOAL_OBS_INDICES
-(lunar: the pad position, index 8; drone: the target vector, 12..14) are removed from
-the normalised observation. Released copilots (the paper's .pt files) saw the full
-normalised observation; `load_released` builds one of those for evaluation.
+By default the project's own copilots never see goal information: the world's
+GOAL_OBS_INDICES (lunar: the pad position, index 8; drone: the target vector, 12..14) are
+removed from the normalised observation (a "goal-free" layout, `full_obs=False`).
+Released copilots (the paper's .pt files) saw the full normalised observation, and so
+does a copilot trained with `copilot.sees_goal: true` (`full_obs=True`); `load_released`
+builds one of the former for evaluation.
+
+The trainer holds every copilot in the full layout with a `goal_gate` leaf (1: the goal
+entries pass, 0: they are zeroed after normalisation, i.e. held at the mean), so that
+copilots that do and do not see the goal share one shape and can be vmapped together in
+a sweep. A gated-off full copilot computes exactly the function of the goal-free copilot
+with the goal rows of its first layers removed (`to_model_layout` does that on export).
 Heads start at zero (mean and log-std layers), so an untrained copilot's residual has
 mean 0 and std 1.
 """
@@ -46,6 +54,8 @@ __all__ = [
     "sample_residual",
     "apply_residual",
     "load_released",
+    "to_model_layout",
+    "to_gated",
 ]
 
 RESIDUAL_LIMIT = 2.0  # the width of the action range [-1, 1]
@@ -77,20 +87,34 @@ class CopilotParams:
     full_obs: bool = struct.field(pytree_node=False, default=False)  # released: goal visible
     action_size: int = struct.field(pytree_node=False, default=2)
     hidden: tuple = struct.field(pytree_node=False, default=(128, 128))
+    # [] float32 or None; with full_obs, 0 zeroes the normalised goal entries (the
+    # trainer's goal-blind copilots), 1 lets them pass; None: no gate (model files)
+    goal_gate: jax.Array | None = None
 
 
 def copilot_input(
-    family: str, full_obs: bool, obs_raw: jax.Array, pilot_action: jax.Array
+    family: str,
+    full_obs: bool,
+    obs_raw: jax.Array,
+    pilot_action: jax.Array,
+    goal_gate: jax.Array | None = None,
 ) -> jax.Array:
     """concat(normalised obs [goal entries removed unless full_obs], pilot action).
 
     obs_raw [..., obs], pilot_action [..., act] -> [..., obs - n_goal + act] (or obs + act).
+    With full_obs and a `goal_gate` ([] float, 0 or 1) the normalised goal entries are
+    multiplied by the gate: 0 holds them at the normalisation mean.
     """
     normalize, goal = obs_spec(family)
     obs = normalize(obs_raw)
     if not full_obs:
         keep = np.array([i for i in range(obs_raw.shape[-1]) if i not in goal])
         obs = obs[..., keep]
+    elif goal_gate is not None and goal:
+        gate = np.ones((obs_raw.shape[-1],), np.float32)
+        gate[list(goal)] = 0.0
+        is_goal = jnp.asarray(gate == 0.0)
+        obs = jnp.where(is_goal, obs * jnp.asarray(goal_gate, obs.dtype), obs)
     return jnp.concatenate([obs, pilot_action.astype(obs.dtype)], axis=-1).astype(jnp.float32)
 
 
@@ -101,8 +125,11 @@ def init_copilot(
     action_size: int,
     hidden: tuple[int, ...] = (128, 128),
     full_obs: bool = False,
+    goal_gate: jax.Array | None = None,
 ) -> CopilotParams:
-    """Fresh copilot: torch-default hidden layers, zero-initialised Gaussian head."""
+    """Fresh copilot: torch-default hidden layers, zero-initialised Gaussian head.
+
+    `goal_gate` (with full_obs) gives the gated full layout the trainer uses."""
     key_pi, key_v = jax.random.split(key)
     n_goal = 0 if full_obs else len(obs_spec(family)[1])
     x = jnp.zeros((1, obs_size - n_goal + action_size), jnp.float32)
@@ -115,6 +142,7 @@ def init_copilot(
         full_obs=full_obs,
         action_size=action_size,
         hidden=tuple(hidden),
+        goal_gate=None if goal_gate is None else jnp.asarray(goal_gate, jnp.float32),
     )
 
 
@@ -122,13 +150,13 @@ def policy_dist(
     params: CopilotParams, obs_raw: jax.Array, pilot_action: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
     """(mean, log_std) of the residual's Gaussian, each [..., act] (before the [-2, 2] clip)."""
-    x = copilot_input(params.family, params.full_obs, obs_raw, pilot_action)
+    x = copilot_input(params.family, params.full_obs, obs_raw, pilot_action, params.goal_gate)
     return GaussianPolicy(params.action_size, params.hidden, zero_head=True).apply(params.policy, x)
 
 
 def value(params: CopilotParams, obs_raw: jax.Array, pilot_action: jax.Array) -> jax.Array:
     """V(obs, pilot action) [...]."""
-    x = copilot_input(params.family, params.full_obs, obs_raw, pilot_action)
+    x = copilot_input(params.family, params.full_obs, obs_raw, pilot_action, params.goal_gate)
     return ValueNet(params.hidden).apply(params.value, x)
 
 
@@ -186,3 +214,70 @@ def load_released(path, family: str) -> tuple[CopilotParams, float]:
         hidden=hidden,
     )
     return params, float(loaded["lambda_param"])
+
+
+def to_model_layout(params: CopilotParams) -> CopilotParams:
+    """The copilot as a model file stores it: no gate. A gated full copilot (the trainer's)
+    becomes the full layout if its gate is open (1) and the goal-free layout if it is
+    closed (0): the goal rows of both first layers (`fc1`, `vf_fc1`) are removed, which
+    computes the same function, since a closed gate feeds those rows exactly 0.
+    Ungated copilots are returned as they are. Host (numpy) or device arrays alike."""
+    if params.goal_gate is None:
+        return params
+    gate = float(np.asarray(params.goal_gate))
+    if gate not in (0.0, 1.0):
+        raise ValueError(f"goal_gate must be 0 or 1 to export a copilot, got {gate}")
+    if not params.full_obs:
+        raise ValueError("goal_gate is only meaningful for a full-observation copilot")
+    if gate == 1.0:
+        return params.replace(goal_gate=None)
+    _, goal = obs_spec(params.family)
+    if not goal:
+        return params.replace(goal_gate=None, full_obs=False)
+
+    def drop_rows(tree: dict, layer: str) -> dict:
+        layers = dict(tree["params"])
+        first = dict(layers[layer])
+        kernel = np.asarray(first["kernel"])
+        keep = np.array([i for i in range(kernel.shape[0]) if i not in goal])
+        first["kernel"] = kernel[keep]
+        layers[layer] = first
+        return {**tree, "params": layers}
+
+    return params.replace(
+        policy=drop_rows(params.policy, "fc1"),
+        value=drop_rows(params.value, "vf_fc1"),
+        full_obs=False,
+        goal_gate=None,
+    )
+
+
+def to_gated(params: CopilotParams) -> CopilotParams:
+    """The inverse of `to_model_layout`: any copilot in the trainer's gated full layout, so
+    that copilots of both layouts stack into one pytree (a vmapped evaluation). A full
+    copilot gets gate 1; a goal-free one gets zero rows for the goal inputs and gate 0
+    (the same function: a closed gate feeds those rows 0)."""
+    if params.goal_gate is not None:
+        return params
+    if params.full_obs:
+        return params.replace(goal_gate=jnp.float32(1.0))
+    _, goal = obs_spec(params.family)
+
+    def insert_rows(tree: dict, layer: str) -> dict:
+        layers = dict(tree["params"])
+        first = dict(layers[layer])
+        kernel = jnp.asarray(first["kernel"])
+        n_in = kernel.shape[0] + len(goal)
+        rows = [i for i in range(n_in) if i not in goal]
+        first["kernel"] = (
+            jnp.zeros((n_in, kernel.shape[1]), kernel.dtype).at[jnp.asarray(rows)].set(kernel)
+        )
+        layers[layer] = first
+        return {**tree, "params": layers}
+
+    return params.replace(
+        policy=insert_rows(params.policy, "fc1"),
+        value=insert_rows(params.value, "vf_fc1") if params.value else params.value,
+        full_obs=True,
+        goal_gate=jnp.float32(0.0),
+    )

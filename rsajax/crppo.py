@@ -54,6 +54,7 @@ __all__ = [
     "make_trainer",
     "make_train",
     "make_pilot",
+    "project_expert",
     "make_config_world",
     "fuel_term",
     "batched_autoreset_step",
@@ -76,6 +77,11 @@ class Hyper:
     lr: jax.Array  # float32, ppo.lr
     ent_coef: jax.Array  # float32, ppo.ent_coef
     pilot_index: jax.Array  # int32, the member of a union pilot that flies (0: one pilot)
+    gamma: jax.Array  # float32, ppo.gamma
+    lambda_init: jax.Array  # float32, lagrange.init
+    bootstrap_time_limit: jax.Array  # float32, 1: ppo.time_limit "bootstrap", 0: "terminal"
+    separate_loss: jax.Array  # float32, 1: ppo.loss_form "separate", 0: "scaled"
+    goal_visible: jax.Array  # float32, 1: copilot.sees_goal (the copilot's goal gate)
 
 
 def hyper_from_config(config: TrainConfig, pilot_index: int = 0) -> Hyper:
@@ -87,6 +93,11 @@ def hyper_from_config(config: TrainConfig, pilot_index: int = 0) -> Hyper:
         lr=f32(config.ppo.lr),
         ent_coef=f32(config.ppo.ent_coef),
         pilot_index=jnp.asarray(pilot_index, jnp.int32),
+        gamma=f32(config.ppo.gamma),
+        lambda_init=f32(config.lagrange.init),
+        bootstrap_time_limit=f32(config.ppo.time_limit == "bootstrap"),
+        separate_loss=f32(config.ppo.loss_form == "separate"),
+        goal_visible=f32(config.copilot.sees_goal),
     )
 
 
@@ -226,6 +237,27 @@ def scripted_lunar_expert() -> pilots.Pilot:
     return pilots.Pilot((), _stateless_init, act, "scripted_lunar", 2)
 
 
+PROJECT_EXPERTS = {"lunar": "lunar_lander.npz", "drone": "drone_reacher.npz"}
+
+
+def project_expert(family: str) -> pilots.Pilot:
+    """This project's own expert of a world family (`pilot.source: project`): the Brax PPO
+    expert shipped as models/experts/<world>.npz (docs/pilots.md), deterministic."""
+    from pathlib import Path
+
+    from rsajax import experts
+    from rsajax.config import ConfigError
+
+    name = PROJECT_EXPERTS.get(family)
+    path = Path(__file__).resolve().parents[1] / "models" / "experts" / str(name)
+    if name is None or not path.is_file():
+        raise ConfigError(f"pilot.source: no project expert for {family} worlds ({path})")
+    try:
+        return experts.load_expert(path, world=family)
+    except experts.ExpertError as error:
+        raise ConfigError(f"pilot.source: {error}") from error
+
+
 def _resolve_release(release_dir: str):
     from pathlib import Path
 
@@ -274,7 +306,7 @@ def make_pilot(config: TrainConfig, world, world_params):
                 stack = pilots.release_bc_stack(folder, names=pc.bc_models or None)
             except ValueError as error:
                 raise ConfigError(f"pilot.bc_models: {error}") from error
-            return pilots.imitation(stack, p_switch=pc.p_switch)
+            return pilots.imitation(stack, p_switch=pc.p_switch, shared=pc.shared_draws)
         if pc.source == "release":
             root = _resolve_release(pc.release_dir)
             agent = "lunar_lander_agent" if family == "lunar" else "drone_reacher_agent"
@@ -285,19 +317,18 @@ def make_pilot(config: TrainConfig, world, world_params):
                 pilots.release_lunar_expert if family == "lunar" else pilots.release_drone_expert
             )
             base = loader(ckpts[-1])
+        elif pc.source == "project":
+            base = project_expert(family)
         else:
-            scripted = getattr(pilots, f"scripted_{family}", None)
-            if scripted is None and family == "lunar":
-                scripted = scripted_lunar_expert
-            if scripted is None:
+            if family != "lunar":
                 raise ConfigError(f"pilot.source: no scripted {family} pilot exists")
-            base = scripted()
+            base = scripted_lunar_expert()
     if pc.kind == "expert":
         return base
     if pc.kind == "laggy":
-        return pilots.laggy(base, p_repeat=pc.p_repeat)
+        return pilots.laggy(base, p_repeat=pc.p_repeat, shared=pc.shared_draws)
     if pc.kind == "noisy":
-        return pilots.noisy(base, p_noise=pc.p_noise)
+        return pilots.noisy(base, p_noise=pc.p_noise, shared=pc.shared_draws)
     raise ConfigError(f"pilot.kind: {pc.kind!r} is not available for world {config.env.name!r}")
 
 
@@ -511,7 +542,11 @@ def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> 
         """A fresh train state; `hyper` (default: the config's) as rsajax.sweep gives it."""
         hyper = hyper_from_config(config) if hyper is None else hyper
         key, k_cop, k_env, k_pilot_init, k_pilot_act = jax.random.split(key, 5)
-        copilot = cp.init_copilot(k_cop, family, obs_size, act_size, tuple(ppo.hidden))
+        # always the full layout, gated: runs that do and do not see the goal share a
+        # shape (a sweep vmaps them together); export drops a closed gate's goal rows
+        copilot = cp.init_copilot(
+            k_cop, family, obs_size, act_size, tuple(ppo.hidden), True, hyper.goal_visible
+        )
         env_state = make_reset_pool(world, world_params, k_env, n_envs)
         if env_cfg.stagger_start:
             key, k_stagger = jax.random.split(key)
@@ -523,14 +558,14 @@ def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> 
         pilot_action, pilot_state = pilot.act(
             pilot_params(hyper), pilot_state, env_state.obs, k_pilot_act
         )
-        lambda_param = losses.lagrange_param_init(lag.init)
+        lambda_param = losses.lagrange_param_init(hyper.lambda_init)
         zeros = jnp.zeros((n_envs,), jnp.float32)
         ts = TrainState(
             copilot=copilot,
             opt_state=optimiser.init({"policy": copilot.policy, "value": copilot.value}),
             lambda_param=lambda_param,
             lambda_opt_state=lambda_optimiser.init(lambda_param),
-            pid=losses.pid_init(lag.init, lag.pid_ki if lag.pid_ki > 0 else 1.0),
+            pid=losses.pid_init(hyper.lambda_init, lag.pid_ki if lag.pid_ki > 0 else 1.0),
             env_state=env_state,
             pilot_state=pilot_state,
             pilot_action=pilot_action.astype(jnp.float32),
@@ -548,7 +583,7 @@ def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> 
             return losses.lagrange_multiplier(ts.lambda_param)
         if lag.method == "pid":
             return losses.lagrange_multiplier(ts.lambda_param)  # pid stores lambda's param too
-        return jnp.float32(lag.init)
+        return ts.hyper.lambda_init
 
     # ---------------------------------------------------------------- rollout
 
@@ -594,13 +629,19 @@ def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> 
                 final_action, _ = pilot.act(flying_pilot, pilot_state, final_obs, k_trunc)
                 return cp.value(copilot, final_obs, final_action) * truncated
 
-            trunc_value = jax.lax.cond(
-                any_across(jnp.any(truncated > 0.5), axis_name),
-                truncation_values,
-                lambda _: jnp.zeros_like(value),
-                None,
+            # ppo.time_limit "terminal" (bootstrap 0): a time-limit end is treated as a
+            # crash is, nothing follows it (the original code's targets)
+            bootstrap = ts.hyper.bootstrap_time_limit
+            trunc_value = (
+                jax.lax.cond(
+                    any_across(jnp.any(truncated * bootstrap > 0.5), axis_name),
+                    truncation_values,
+                    lambda _: jnp.zeros_like(value),
+                    None,
+                )
+                * bootstrap
             )
-            pilot_state = pilots.reset_done(pilot, pilot_state, done, k_reset)
+            pilot_state = pilots.reset_done(pilot, pilot_state, done, k_reset, flying_pilot)
             next_action, pilot_state = pilot.act(flying_pilot, pilot_state, stepped.obs, k_pilot)
             ep_ret = ep_ret + env_reward
             ep_cost = ep_cost + reward
@@ -650,14 +691,15 @@ def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> 
 
     # ---------------------------------------------------------------- losses
 
-    def copilot_loss(nets, mb, lam, ent_coef, key):
+    def copilot_loss(nets, mb, lam, hyper, goal_gate, key):
         copilot = cp.CopilotParams(
             policy=nets["policy"],
             value=nets["value"],
             family=family,
-            full_obs=False,
+            full_obs=True,
             action_size=act_size,
             hidden=tuple(ppo.hidden),
+            goal_gate=goal_gate,
         )
         mean, log_std = cp.policy_dist(copilot, mb["obs"], mb["pilot_action"])
         log_prob = gaussian_log_prob(mb["raw_residual"], mean, log_std)
@@ -671,8 +713,16 @@ def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> 
             value_loss = losses.value_loss(values, mb["target"])
         entropy = jnp.mean(gaussian_entropy(log_std))
         penalty = losses.residual_penalty(gaussian_sample(key, mean, log_std), ppo.huber_delta)
-        l_ppo = losses.ppo_loss(surrogate, value_loss, entropy, ppo.vf_coef, ent_coef)
-        total = losses.constrained_policy_loss(penalty, l_ppo, lam)
+        total = losses.constrained_loss(
+            penalty,
+            surrogate,
+            value_loss,
+            entropy,
+            lam,
+            ppo.vf_coef,
+            hyper.ent_coef,
+            hyper.separate_loss > 0.5,
+        )
         approx_kl = jnp.mean(
             (jnp.exp(log_prob - mb["log_prob"]) - 1.0) - (log_prob - mb["log_prob"])
         )
@@ -697,7 +747,7 @@ def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> 
             traj.truncated,
             traj.truncation_value,
             last_value,
-            ppo.gamma,
+            ts.hyper.gamma,
             ppo.gae_lambda,
         )
         if ppo.normalize_advantages:
@@ -715,6 +765,7 @@ def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> 
             "done": flat(jnp.maximum(traj.terminated, traj.truncated)),
         }
         hyper = ts.hyper
+        goal_gate = ts.copilot.goal_gate
         lr = hyper.lr * lr_scale
         lambda_lr = hyper.lambda_lr * lr_scale
 
@@ -724,9 +775,9 @@ def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> 
             lam = (
                 losses.lagrange_multiplier(lambda_param)
                 if lag.method != "fixed"
-                else jnp.float32(lag.init)
+                else hyper.lambda_init
             )
-            (total, aux), grads = copilot_grad(nets, mb, lam, hyper.ent_coef, key)
+            (total, aux), grads = copilot_grad(nets, mb, lam, hyper, goal_gate, key)
             # warm-up trains the value only: the policy's gradient is zeroed before the
             # clip (so it does not eat the norm budget) and its params kept as they were
             grads = {

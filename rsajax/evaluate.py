@@ -36,6 +36,7 @@ __all__ = [
     "EvalResult",
     "EvaluationError",
     "evaluate",
+    "evaluate_many",
     "check_pair",
     "PilotUnion",
     "CopilotUnion",
@@ -356,6 +357,107 @@ def evaluate(
         pilot_action=None if out["actions"] is None else np.asarray(out["actions"][0]),
         applied_action=None if out["actions"] is None else np.asarray(out["actions"][1]),
     )
+
+
+def evaluate_many(
+    world: Any,
+    params: Any,
+    pilots: Sequence[Any],
+    copilots: Sequence[Any],
+    pairs: Sequence[tuple[int, int]],
+    n_episodes: int,
+    keys: Sequence[jax.Array],
+    max_steps: int = 1000,
+    *,
+    deterministic_copilot: bool = False,
+) -> list[EvalResult]:
+    """Fly every (pilot index, copilot index) pair of `pairs` for `n_episodes` episodes, all
+    pairs at once: one compiled program vmapped over the pairs (`evaluate`'s rollout).
+
+    pilots     pilots of one action size (`rsajax.pilots.Pilot` or `load_pilot`'s); they
+               sit behind one union, so under the vmap every pilot acts at every step and
+               each pair's action is selected
+    copilots   `rsajax.copilot.CopilotParams` of one family and hidden sizes, goal-free or
+               full layouts alike (`copilot.to_gated` stacks them), or None for no copilot
+    keys       one PRNG key per pair (the same key gives a pair the same terrains and
+               pushes as `evaluate` with that key)
+    Returns one `EvalResult` per pair (no initial states, trajectories or actions).
+    Episodes, pairs and 1000 steps of the world cost memory and time in proportion:
+    split a large batch of pairs over calls."""
+    import rsajax.copilot as cp
+    import rsajax.pilots as pilot_lib
+
+    if not pairs:
+        raise EvaluationError("evaluate_many: no pairs to fly")
+    if len(keys) != len(pairs):
+        raise EvaluationError(f"evaluate_many: {len(keys)} keys for {len(pairs)} pairs")
+    for p_index, c_index in pairs:
+        if not 0 <= p_index < len(pilots) or not 0 <= c_index < len(copilots):
+            raise EvaluationError(f"evaluate_many: pair {(p_index, c_index)} out of range")
+    union = pilot_lib.union(
+        [pilot_lib.Pilot(p.params, p.init, p.act, getattr(p, "name", "pilot")) for p in pilots]
+    )
+    real = [c for c in copilots if c is not None]
+    if real:
+        gated = [cp.to_gated(c) for c in real]
+        shapes = {str(jax.tree.map(np.shape, (g.policy, g.value))) for g in gated}
+        if len({(g.family, g.hidden, g.action_size) for g in gated}) > 1 or len(shapes) > 1:
+            raise EvaluationError("evaluate_many: copilots of different families or sizes")
+        template = gated[0]
+    used = []
+    for _, c_index in pairs:
+        c = copilots[c_index]
+        used.append(None if c is None else cp.to_gated(c))
+    has_copilot = jnp.asarray([c is not None for c in used])
+    if real:
+        fill = [template if c is None else c for c in used]
+        stacked = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *fill)
+    which = jnp.asarray([p for p, _ in pairs], jnp.int32)
+    pilot_params = union.params.replace(which=which)
+    pilot_axes = pilot_lib.UnionParams(which=0, members=None)
+
+    def copilot_act(c_params, obs, pilot_action, key, deterministic):
+        on, c = c_params
+        residual = cp.copilot_act(c, obs, pilot_action, key, deterministic)
+        return jnp.where(on, residual, 0.0)
+
+    one = partial(
+        _rollout,
+        world,
+        union.init,
+        union.act,
+        copilot_act if real else None,
+        None,
+        False,
+        int(n_episodes),
+        int(max_steps),
+        bool(deterministic_copilot),
+    )
+    c_arg = (has_copilot, stacked) if real else ()
+    c_axes = (0, 0) if real else None
+    run = jax.jit(jax.vmap(one, in_axes=(None, pilot_axes, c_axes, 0)))
+    out = jax.device_get(run(params, pilot_params, c_arg, jnp.stack(list(keys))))
+    results = []
+    for i in range(len(pairs)):
+        if np.any(out["nonfinite"][i]):
+            raise EvaluationError(
+                f"pair {pairs[i]}: non-finite actions in {int(np.sum(out['nonfinite'][i]))} "
+                f"of {n_episodes} episodes"
+            )
+        results.append(
+            EvalResult(
+                success=np.asarray(out["success"][i], bool),
+                crash=np.asarray(out["crash"][i], bool),
+                timeout=np.asarray(out["timeout"][i], bool),
+                unfinished=np.asarray(out["unfinished"][i], bool),
+                goal_return=np.asarray(out["goal_return"][i], np.float32),
+                length=np.asarray(out["length"][i], np.int32),
+                residual_norm=np.asarray(out["residual_norm"][i], np.float32),
+                applied_change_norm=np.asarray(out["applied_change_norm"][i], np.float32),
+                alive=None,
+            )
+        )
+    return results
 
 
 # -------------------------------------------------------------- one compile, many pairs

@@ -35,14 +35,16 @@ def copilot_header(config, state, extra: dict | None = None) -> dict:
     """The model-file header of the copilot in train `state` trained with `config`."""
     from rsajax import checkpoint as ckpt
     from rsajax import config as config_lib
-    from rsajax.copilot import world_family
+    from rsajax.copilot import to_model_layout, world_family
 
     lam = float(np.logaddexp(0.0, float(np.asarray(state.lambda_param))))  # softplus
+    layout = to_model_layout(state.copilot)
     header = {
         "kind": "copilot",
         "world": world_family(config.env.name),
         "trained_in": config.env.name,
-        "full_obs": bool(state.copilot.full_obs),
+        # the copilot's input layout: the goal entries are among its inputs or not
+        "full_obs": bool(layout.full_obs),
         "env_steps": int(np.asarray(state.env_steps)),
         "update": int(np.asarray(state.update)),
         "lambda": lam,
@@ -64,11 +66,13 @@ def write_copilot(
     import jax
 
     from rsajax.checkpoint_io import save_model
+    from rsajax.copilot import to_model_layout
 
     host = jax.device_get(state)
+    layout = to_model_layout(host.copilot)  # a closed goal gate: the goal rows dropped
     trees = {
-        "policy": jax.tree.map(np.asarray, host.copilot.policy),
-        "value": jax.tree.map(np.asarray, host.copilot.value),
+        "policy": jax.tree.map(np.asarray, layout.policy),
+        "value": jax.tree.map(np.asarray, layout.value),
     }
     header = copilot_header(config, host, extra)
     path = Path(path)

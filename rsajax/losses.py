@@ -6,7 +6,9 @@ Conventions (time-major rollout arrays, T steps x n envs):
   the usual PPO objective to minimise (Schulman et al. 2017, as OpenAI baselines combine it);
 - the copilot's loss is (penalty + lambda * L_PPO) / (1 + lambda): lambda weighs the task
   (the constraint on the copilot's reward) against the residual penalty, and the
-  division keeps the gradient scale bounded as lambda grows;
+  division keeps the gradient scale bounded as lambda grows (`constrained_loss`; its
+  "separate" form, the original code's, keeps the value and entropy terms outside the
+  factor: (penalty + lambda * L_surr) / (1 + lambda) + vf * L_value - ent * H);
 - lambda = softplus(lambda_param); its loss lambda * (sum of minibatch rewards -
   d * episodes ended in the minibatch) / minibatch size is minimised, so lambda grows
   while the rewards fall short of d per episode (constraint violated) and shrinks
@@ -30,6 +32,7 @@ __all__ = [
     "residual_penalty",
     "ppo_loss",
     "constrained_policy_loss",
+    "constrained_loss",
     "lagrange_multiplier",
     "lagrange_param_init",
     "inverse_softplus",
@@ -160,6 +163,29 @@ def constrained_policy_loss(
     return (penalty + lam * l_ppo) / (1.0 + lam)
 
 
+def constrained_loss(
+    penalty: jax.Array,
+    surrogate_loss: jax.Array,
+    value_loss: jax.Array,
+    entropy: jax.Array,
+    lagrange_multiplier_value: jax.Array,
+    vf_coef: float,
+    ent_coef: float,
+    separate: jax.Array | bool = False,
+) -> jax.Array:
+    """The copilot's total loss in either form (all inputs [] scalars; lambda constant).
+
+    scaled (separate false): (penalty + lambda (L_surr + vf L_value - ent H)) / (1 + lambda),
+    the same as `constrained_policy_loss(penalty, ppo_loss(...), lambda)`;
+    separate (true, the original code): (penalty + lambda L_surr) / (1 + lambda)
+    + vf L_value - ent H. `separate` may be traced (a sweep's 0/1 per run)."""
+    lam = jax.lax.stop_gradient(lagrange_multiplier_value)
+    task = (penalty + lam * surrogate_loss) / (1.0 + lam)
+    rest = vf_coef * value_loss - ent_coef * entropy
+    weight = jnp.where(jnp.asarray(separate, bool), 1.0, lam / (1.0 + lam))
+    return task + weight * rest
+
+
 def lagrange_multiplier(lambda_param: jax.Array) -> jax.Array:
     """lambda = softplus(param) >= 0."""
     return jax.nn.softplus(lambda_param)
@@ -171,12 +197,14 @@ def inverse_softplus(y: float) -> float:
     return y + jnp.log(-jnp.expm1(-y))
 
 
-def lagrange_param_init(initial_lambda: float) -> jax.Array:
+def lagrange_param_init(initial_lambda: float | jax.Array) -> jax.Array:
     """The free parameter for an initial lambda: the value itself when >= 10 (as the paper's
-    code stores it; softplus(x) = x to within 5e-5 there), else inverse_softplus(value)."""
-    if initial_lambda >= 10.0:
-        return jnp.asarray(initial_lambda, jnp.float32)
-    return jnp.asarray(inverse_softplus(initial_lambda), jnp.float32)
+    code stores it; softplus(x) = x to within 5e-5 there), else inverse_softplus(value).
+    `initial_lambda` may be traced (a sweep's per-run value)."""
+    lam = jnp.asarray(initial_lambda, jnp.float32)
+    # the inverse is evaluated on a safe argument so that the unused branch is finite
+    small = inverse_softplus(jnp.minimum(lam, 10.0))
+    return jnp.where(lam >= 10.0, lam, small).astype(jnp.float32)
 
 
 def constraint_margin(

@@ -13,8 +13,12 @@ released pilots do. Actions are float32 in ``[-1, 1]``. ``params`` is a pytree h
 network weights, the normalisation constants and the surrogate's probabilities, so all of
 them can be vmapped, and ``act`` can run inside a jitted training scan.
 
-Randomness is per env: laggy repeats, noise and model switches are independent draws for
-every env (the paper's code drew one per step for its whole vector of envs).
+Randomness is per env by default: laggy repeats, noise and model switches are
+independent draws for every env, and a finished env's pilot state is re-initialised.
+With ``shared=True`` (``pilot.shared_draws``) the surrogates draw as the paper's code
+did: one coin per step for the whole batch, one imitation model for every env, and the
+laggy pilot's held action and the imitation pilot's model kept across episode ends
+(each pilot's ``reset`` says what a reset keeps).
 """
 
 from __future__ import annotations
@@ -66,6 +70,9 @@ class Pilot(NamedTuple):
     act: Callable[[Any, Any, jax.Array, jax.Array], tuple[jax.Array, Any]]
     name: str
     action_size: int | None = None
+    # reset(params, state, done [n] bool, key) -> state: what an episode's end does to
+    # the pilot state; None: the finished envs are re-initialised (`reset_done`)
+    reset: Callable[[Any, Any, jax.Array, jax.Array], Any] | None = None
 
 
 # (observation size, action size, number of leading observation values the pilots read)
@@ -214,17 +221,26 @@ def expert(world: str, net_params: Any) -> Pilot:
     raise ValueError(f"unknown world {world!r}; experts exist for lunar and drone")
 
 
-def laggy(base: Pilot, p_repeat: float = 0.8, action_size: int | None = None) -> Pilot:
+def laggy(
+    base: Pilot, p_repeat: float = 0.8, action_size: int | None = None, shared: bool = False
+) -> Pilot:
     """Repeats its previous action with probability ``p_repeat``, else takes ``base``'s.
 
-    The first action of an episode (after ``init`` or ``reset_done``) is always ``base``'s.
-    ``base`` acts every step (its own state, e.g. an imitation pilot's model index, keeps
-    evolving). State: ``{"base", "prev_action" [n, A], "has_prev" [n] bool}``.
+    The first action of an episode (after ``init`` or ``reset_done``) is always ``base``'s,
+    unless ``shared``: then one repeat coin is drawn per step for the whole batch, and the
+    held action survives an episode's end (the new episode may start by repeating the old
+    one's last action), as in the paper's code. ``base`` acts every step (its own state,
+    e.g. an imitation pilot's model index, keeps evolving).
+    State: ``{"base", "prev_action" [n, A], "has_prev" [n] bool}``.
     """
     size = action_size if action_size is not None else getattr(base, "action_size", None)
     if size is None:
         raise ValueError(f"laggy({base.name}): give action_size= (the base pilot does not say)")
-    params = {"base": base.params, "p_repeat": _probability("p_repeat", p_repeat)}
+    params = {
+        "base": base.params,
+        "p_repeat": _probability("p_repeat", p_repeat),
+        "shared": jnp.asarray(bool(shared)),
+    }
 
     def init(key, n_envs):
         return {
@@ -236,28 +252,57 @@ def laggy(base: Pilot, p_repeat: float = 0.8, action_size: int | None = None) ->
     def act(params, state, obs, key):
         key_base, key_repeat = jax.random.split(key)
         base_action, base_state = base.act(params["base"], state["base"], obs, key_base)
-        u = jax.random.uniform(key_repeat, (obs.shape[0],))
+        u = _coins(key_repeat, obs.shape[0], params["shared"])
         repeat = state["has_prev"] & (u < params["p_repeat"])
         action = jnp.where(repeat[:, None], state["prev_action"], base_action)
         new_state = {"base": base_state, "prev_action": action, "has_prev": jnp.ones_like(repeat)}
         return action, new_state
 
-    return Pilot(params, init, act, f"laggy({base.name})", size)
+    def reset(params, state, done, key):
+        fresh = init(key, done.shape[0])
+        fresh["base"] = reset_done(base, state["base"], done, key, params["base"])
+        own = {k: _pick(done & ~params["shared"], fresh[k], state[k]) for k in fresh if k != "base"}
+        return {"base": fresh["base"], **own}
+
+    return Pilot(params, init, act, f"laggy({base.name})", size, reset)
 
 
-def noisy(base: Pilot, p_noise: float = 0.5) -> Pilot:
-    """With probability ``p_noise`` a uniform random action in ``[-1, 1]^A``, else ``base``'s."""
-    params = {"base": base.params, "p_noise": _probability("p_noise", p_noise)}
+def _coins(key: jax.Array, n: int, shared: jax.Array) -> jax.Array:
+    """[n] uniform draws; with ``shared`` every env gets env 0's (one coin for the batch)."""
+    u = jax.random.uniform(key, (n,))
+    return jnp.where(shared, jnp.broadcast_to(u[0], u.shape), u)
+
+
+def _pick(mask: jax.Array, new: Any, old: Any) -> Any:
+    """``new`` where ``mask`` ([n] bool) else ``old``, for one [n, ...] leaf."""
+    return jnp.where(mask.reshape(mask.shape + (1,) * (old.ndim - 1)), new, old)
+
+
+def noisy(base: Pilot, p_noise: float = 0.5, shared: bool = False) -> Pilot:
+    """With probability ``p_noise`` a uniform random action in ``[-1, 1]^A``, else ``base``'s.
+
+    ``shared``: one coin per step for the whole batch (every env random, or none); the
+    random actions themselves are drawn per env, as in the paper's code."""
+    params = {
+        "base": base.params,
+        "p_noise": _probability("p_noise", p_noise),
+        "shared": jnp.asarray(bool(shared)),
+    }
 
     def act(params, state, obs, key):
         key_base, key_coin, key_noise = jax.random.split(key, 3)
         base_action, base_state = base.act(params["base"], state, obs, key_base)
-        u = jax.random.uniform(key_coin, (obs.shape[0],))
+        u = _coins(key_coin, obs.shape[0], params["shared"])
         noise = jax.random.uniform(key_noise, base_action.shape, jnp.float32, -1.0, 1.0)
         action = jnp.where((u < params["p_noise"])[:, None], noise, base_action)
         return action, base_state
 
-    return Pilot(params, base.init, act, f"noisy({base.name})", getattr(base, "action_size", None))
+    def reset(params, state, done, key):
+        return reset_done(base, state, done, key, params["base"])
+
+    return Pilot(
+        params, base.init, act, f"noisy({base.name})", getattr(base, "action_size", None), reset
+    )
 
 
 def stack_params(trees: list[Any]) -> Any:
@@ -271,13 +316,20 @@ def stack_params(trees: list[Any]) -> Any:
     return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x, jnp.float32) for x in xs]), *trees)
 
 
-def imitation(bc_params_stack: Any, p_switch: float = 0.001, world: str | None = None) -> Pilot:
+def imitation(
+    bc_params_stack: Any,
+    p_switch: float = 0.001,
+    world: str | None = None,
+    shared: bool = False,
+) -> Pilot:
     """Imitation surrogate over ``K`` BC models (``GaussianPolicy`` params stacked on a
     leading ``K`` axis, see :func:`stack_params`).
 
     Every env flies one model, drawn uniformly at ``init`` (so also at every episode start
     through ``reset_done``); before each step it switches, with probability ``p_switch``,
     to a uniformly drawn model (possibly the same one). Action = clip(Gaussian sample).
+    ``shared``: one model flies every env, the switch coin and the new model are drawn
+    once per step for the batch, and a reset keeps the model (the paper's code).
     ``world`` is inferred from the input size (9 lunar, 15 drone) unless given.
     State: ``{"model": [n] int32}``.
     """
@@ -296,17 +348,26 @@ def imitation(bc_params_stack: Any, p_switch: float = 0.001, world: str | None =
         "obs_mean": mean,
         "obs_scale": scale,
         "p_switch": _probability("p_switch", p_switch),
+        "shared": jnp.asarray(bool(shared)),
     }
 
+    def draw_models(key, n, shared):
+        drawn = jax.random.randint(key, (n,), 0, n_models, jnp.int32)
+        return jnp.where(shared, jnp.broadcast_to(drawn[0], drawn.shape), drawn)
+
     def init(key, n_envs):
+        # the shared flag is a param, but init has none: each env's own draw, and env 0's
+        # model is given to every env by the first `act` of a shared pilot (below)
         return {"model": jax.random.randint(key, (n_envs,), 0, n_models, jnp.int32)}
 
     def act(params, state, obs, key):
         key_coin, key_pick, key_sample = jax.random.split(key, 3)
         n = obs.shape[0]
-        switch = jax.random.uniform(key_coin, (n,)) < params["p_switch"]
-        drawn = jax.random.randint(key_pick, (n,), 0, n_models, jnp.int32)
-        model = jnp.where(switch, drawn, state["model"])
+        shared = params["shared"]
+        switch = _coins(key_coin, n, shared) < params["p_switch"]
+        drawn = draw_models(key_pick, n, shared)
+        current = jnp.where(shared, jnp.broadcast_to(state["model"][0], (n,)), state["model"])
+        model = jnp.where(switch, drawn, current)
         x = _normalised(params, obs, world, "imitation")
         # All K models on all envs ([K, n, A]) then pick: K is small, and this avoids
         # gathering a copy of the weights per env.
@@ -317,19 +378,25 @@ def imitation(bc_params_stack: Any, p_switch: float = 0.001, world: str | None =
         action = jnp.clip(gaussian_sample(key_sample, mu, log_std), -1.0, 1.0)
         return action.astype(jnp.float32), {"model": model}
 
-    return Pilot(params, init, act, f"imitation[{n_models}]", action_size)
+    def reset(params, state, done, key):
+        fresh = init(key, done.shape[0])
+        return {"model": _pick(done & ~params["shared"], fresh["model"], state["model"])}
+
+    return Pilot(params, init, act, f"imitation[{n_models}]", action_size, reset)
 
 
-def reset_done(pilot: Any, pilot_state: Any, done: jax.Array, key: jax.Array) -> Any:
-    """Re-initialise (``pilot.init`` with ``key``) the envs where ``done[n]`` is set."""
-    done = jnp.asarray(done)
+def reset_done(
+    pilot: Any, pilot_state: Any, done: jax.Array, key: jax.Array, params: Any = None
+) -> Any:
+    """The pilot state after the envs where ``done[n]`` is set finished an episode: the
+    pilot's own ``reset`` (with ``params``, default ``pilot.params``) where it has one,
+    else those envs re-initialised with ``pilot.init(key, n)``."""
+    done = jnp.asarray(done).astype(bool)
+    own = getattr(pilot, "reset", None)
+    if own is not None:
+        return own(pilot.params if params is None else params, pilot_state, done, key)
     fresh = pilot.init(key, done.shape[0])
-
-    def pick(new, old):
-        mask = done.reshape(done.shape + (1,) * (old.ndim - 1)).astype(bool)
-        return jnp.where(mask, new, old)
-
-    return jax.tree.map(pick, fresh, pilot_state)
+    return jax.tree.map(lambda new, old: _pick(done, new, old), fresh, pilot_state)
 
 
 @struct.dataclass
@@ -372,9 +439,17 @@ def union(members: Sequence[Pilot]) -> Pilot:
     def act(params, state, obs, key):
         return jax.lax.switch(params.which, branches, (params.members, state, obs, key))
 
+    def reset(params, state, done, key):
+        # every member's state follows the episodes (the members that do not fly too)
+        keys = jax.random.split(key, len(members))
+        return tuple(
+            reset_done(m, s, done, k, p)
+            for m, s, k, p in zip(members, state, keys, params.members, strict=True)
+        )
+
     params = UnionParams(which=jnp.zeros((), jnp.int32), members=tuple(m.params for m in members))
     name = "union[" + ",".join(m.name for m in members) + "]"
-    return Pilot(params, init, act, name, next(iter(sizes), None))
+    return Pilot(params, init, act, name, next(iter(sizes), None), reset)
 
 
 def select_member(pilot: Pilot, index: Any) -> Any:

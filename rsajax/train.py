@@ -303,6 +303,13 @@ def run(
     d = config_lib.derived(config)
     trainer = crppo.make_trainer(config)  # builds pilot (reads model files) before compiling
     key = jax.random.PRNGKey(config.seed)
+    print(
+        f"compiling the training program ({d.n_updates:,d} updates of {d.batch_size:,d} env "
+        f"steps; {config.log.updates_per_chunk} per chunk): the first progress line follows "
+        "the first chunk (on a CPU the lunar worlds' compile takes a few minutes)",
+        file=out,
+        flush=True,
+    )
     if resume:
         path = ckpt.latest(ckpt_dir)
         state, meta = ckpt.restore(path, jax.eval_shape(trainer.init, key), config)
@@ -428,16 +435,45 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     p.add_argument("--print-config", action="store_true", help="print the resolved config, exit")
+    p.add_argument(
+        "--cpu-settings",
+        action="store_true",
+        help="on an accelerator, ignore the preset's on_accelerator settings",
+    )
     return p
+
+
+def device_line() -> tuple[str, bool]:
+    """('gpu: NVIDIA H100 80GB HBM3 (1 device)', True) for what JAX found; True when it is
+    an accelerator (the default backend is not the CPU)."""
+    import jax
+
+    devices = jax.devices()
+    backend = jax.default_backend()
+    kind = getattr(devices[0], "device_kind", str(devices[0]))
+    count = f"{len(devices)} device{'s' if len(devices) != 1 else ''}"
+    return f"{backend}: {kind} ({count})", backend != "cpu"
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        config = config_lib.load(args.config, args.set)
+        where, accelerator = device_line()
+        use_accelerator = accelerator and not args.cpu_settings
+        config = config_lib.load(args.config, args.set, accelerator=use_accelerator)
     except config_lib.ConfigError as err:
         print(f"config error: {err}", file=sys.stderr)
         return 2
+    if not args.print_config:
+        extra = config_lib.accelerator_overrides(config)
+        if use_accelerator and extra:
+            print(
+                f"found {where}: using the preset's on_accelerator settings "
+                f"({', '.join(extra)}); --cpu-settings keeps the CPU's",
+                flush=True,
+            )
+        else:
+            print(f"found {where}", flush=True)
     if args.print_config:
         import yaml
 

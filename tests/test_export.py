@@ -10,6 +10,7 @@ import pytest
 from tiny_affine import TINY_AFFINE
 
 from rsajax import config as config_lib
+from rsajax import copilot as cp
 from rsajax import evaluate, export, train
 from rsajax.checkpoint_io import load_model
 
@@ -35,27 +36,48 @@ def test_finished_run_writes_its_copilot(finished):
     assert header["update"] == int(state.update)
     assert header["config"]["env"]["name"] == "affine"
     assert header["lambda"] == pytest.approx(float(jax.nn.softplus(state.lambda_param)))
-    for got, want in zip(
-        jax.tree.leaves(trees["policy"]), jax.tree.leaves(state.copilot.policy), strict=True
-    ):
+    # the trainer's gated full layout, goal gate closed: the file has no goal inputs
+    assert header["full_obs"] is False
+    kernel = np.asarray(state.copilot.policy["params"]["fc1"]["kernel"])
+    keep = [i for i in range(kernel.shape[0]) if i != 6]  # affine GOAL_OBS_INDICES = (6,)
+    assert trees["policy"]["params"]["fc1"]["kernel"].shape[0] == kernel.shape[0] - 1
+    np.testing.assert_array_equal(trees["policy"]["params"]["fc1"]["kernel"], kernel[keep])
+    np.testing.assert_array_equal(
+        trees["value"]["params"]["vf_fc1"]["kernel"],
+        np.asarray(state.copilot.value["params"]["vf_fc1"]["kernel"])[keep],
+    )
+    want_tree = cp.to_model_layout(jax.device_get(state.copilot)).policy
+    for got, want in zip(jax.tree.leaves(trees["policy"]), jax.tree.leaves(want_tree), strict=True):
         np.testing.assert_array_equal(got, np.asarray(want))
 
 
 def test_exported_copilot_acts_as_the_trained_one(finished, tmp_path):
     """Exported from the checkpoint (as for a run copied back from a GPU machine) and
     loaded the way evaluate loads a run folder: same residual mean as the train state's
-    own copilot on the same inputs."""
-    from rsajax import copilot as cp
-
+    own copilot on the same inputs (the file's goal-free layout against the state's gated
+    full one, equal up to the order of the first layer's float32 sums)."""
     run_dir, state = finished
     out = export.export_run(run_dir, tmp_path / "c.npz")
     loaded = evaluate.load_copilot_source(out, "affine")
     obs = jax.random.normal(jax.random.PRNGKey(1), (5, state.env_state.obs.shape[-1]))
     pilot_action = jax.random.uniform(jax.random.PRNGKey(2), (5, 2), minval=-1, maxval=1)
+    assert loaded.params.full_obs is False
     want = cp.policy_dist(state.copilot, obs, pilot_action)
     got = cp.policy_dist(loaded.params, obs, pilot_action)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
+    # the value net trained in the warm-up (the policy's head is still zero): the same
+    # function in both layouts, and the goal entry is an input of neither
+    moved = obs.at[:, 6].add(5.0)
+    want_v = np.asarray(cp.value(state.copilot, obs, pilot_action))
+    assert np.std(want_v) > 1e-3  # a value that depends on the inputs
+    for o in (obs, moved):
+        np.testing.assert_allclose(
+            np.asarray(cp.value(loaded.params, o, pilot_action)), want_v, rtol=1e-5, atol=1e-5
+        )
+        np.testing.assert_allclose(
+            np.asarray(cp.value(state.copilot, o, pilot_action)), want_v, rtol=1e-5, atol=1e-5
+        )
 
 
 def test_export_refuses_to_overwrite_and_names_missing_runs(finished, tmp_path, capsys):

@@ -8,8 +8,12 @@
 # mujoco-mjx==3.17.0 trimesh jaxopt ml_collections tensorboardX`); carry .whl/gpu and
 # .gpu (the paper's release, 16 MB): the 64 MiB carry limit holds both.
 set -e
-python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
-    --target /tmp/site .whl/gpu/*.whl
+# The lunar worlds need none of these wheels (no brax, MuJoCo or tensorboardX on their
+# path with log.tensorboard=false): a lunar-only call may leave .whl/gpu behind.
+if ls .whl/gpu/*.whl > /dev/null 2>&1; then
+    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+        --target /tmp/site .whl/gpu/*.whl
+fi
 export PYTHONPATH=/tmp/site
 # envs/ installs as rsajax.envs; an editable install maps it, a link is the fallback.
 if ! python3 -m pip install -q --no-index --no-deps --no-build-isolation -e . >/tmp/editable.log 2>&1; then
@@ -17,7 +21,7 @@ if ! python3 -m pip install -q --no-index --no-deps --no-build-isolation -e . >/
     export PYTHONPATH="$PWD:/tmp/site"
 fi
 # the paper's release travels in .gpu/ (ignored) since ../shared does not travel
-mkdir -p ../shared && ln -sfn "$PWD/.gpu/rsa_release" ../shared/rsa_release
+[ -e ../shared/rsa_release ] || { mkdir -p ../shared && ln -sfn "$PWD/.gpu/rsa_release" ../shared/rsa_release; }
 export PYTHONUNBUFFERED=1
 set +e
 python3 -c "import jax, flax, optax, chex, orbax.checkpoint as oc, brax, mujoco
