@@ -8,7 +8,9 @@ episodes of the goal world. Every pair with the same pilot uses the same key (th
 terrains and initial pushes as `rsajax.evaluate --seed S --pilot P`), so copilots are
 compared on the same episodes. `--pilots` takes the kinds of `rsajax.evaluate`;
 `imitation:bc3+bc4+bc5` is the imitation surrogate built on those people only (unseen
-pilots), `none` flies the pilot alone as a copilot row (`--copilots none ...`).
+pilots), `noisy@models/experts/lunar_lander.npz` a surrogate built on that expert file
+(the project's own; default the release's), and `none` in `--copilots` flies the pilot
+alone.
 
 On a GPU all pairs run at once (split with `--pairs-per-call`); on a CPU the same
 program runs, slower. The JSON holds one record per pair: the rates with 95% Wilson
@@ -29,9 +31,10 @@ import benchlib
 def _pilot(spec: str, world_name: str, release: str):
     from rsajax import evaluate as ev
 
+    spec, _, model = spec.partition("@")
     kind, _, people = spec.partition(":")
     include = [p for p in people.split("+") if p] or None
-    return ev.load_pilot(kind, world_name, release_dir=release, include=include)
+    return ev.load_pilot(kind, world_name, model or None, release_dir=release, include=include)
 
 
 def _copilot(spec: str, world_name: str, release: str):
@@ -59,9 +62,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     import jax
-    from rsajax.envs import make
 
     from rsajax import stats
+    from rsajax.envs import make
 
     world, params = make(args.env)
     pilot_specs = [p.strip() for p in args.pilots.split(",") if p.strip()]
@@ -78,9 +81,9 @@ def main(argv=None) -> int:
     # copilot flown with that pilot; people-restricted imitation pilots get their own
     keys = []
     for p, _ in pairs:
-        kind = pilot_specs[p].partition(":")[0]
+        kind = pilot_specs[p].partition("@")[0].partition(":")[0]
         key = ev.pilot_key(args.seed, kind)
-        if ":" in pilot_specs[p]:
+        if ":" in pilot_specs[p] or "@" in pilot_specs[p]:
             key = jax.random.fold_in(key, 1 + p)
         keys.append(key)
     records = []

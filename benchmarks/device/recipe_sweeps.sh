@@ -13,7 +13,8 @@
 # so that a fresh machine can continue when .gpu/ carries both.
 # EVAL=1: once no sweep is still short of its steps, every run's copilot, the released
 # copilot and no copilot are flown with the laggy, noisy, imitation and unseen-people
-# pilots, 1000 episodes each, evaluation seed 2026 -> $OUT/eval_recipe.json.
+# pilots (the release's experts and people) and the laggy and noisy pilots built on the
+# project's own expert, 1000 episodes each, evaluation seed 2026 -> $OUT/eval_recipe.json.
 set -u
 source benchmarks/device/setup.sh > "$OUT/setup.log" 2>&1
 cat "$OUT/setup.log"
@@ -66,9 +67,11 @@ if [ -n "${EVAL:-}" ]; then
     for name in $NAMES; do grep -q "^done:" "$OUT/$name.log" || short=1; done
     if [ "$short" = 0 ] || [ -n "${EVAL_ANYWAY:-}" ]; then
         export XLA_PYTHON_CLIENT_MEM_FRACTION=0.85
+        OWN="laggy@models/experts/lunar_lander.npz,noisy@models/experts/lunar_lander.npz"
         timeout -k 30 "${EVAL_LIMIT:-240}" python3 benchmarks/eval_many.py --env lunar_lander \
             --copilots none release runs/table1/*/copilot.npz runs/ablation/*/copilot.npz \
-            --pilots laggy,noisy,imitation,imitation:bc3+bc4+bc5 --episodes "${EPISODES:-1000}" --seed 2026 \
+            --pilots "laggy,noisy,imitation,imitation:bc3+bc4+bc5,$OWN" \
+            --episodes "${EPISODES:-1000}" --seed 2026 \
             --json "$OUT/eval_recipe.json" > "$OUT/eval.log" 2>&1
         echo "eval rc=$?"; tail -n 5 "$OUT/eval.log"
     fi
