@@ -1,8 +1,14 @@
-# The default preset: runs on a fresh machine with only what ships in the repository.
-# Lunar Lander copilot trained with a noisy surrogate pilot whose expert is the project's
-# scripted lander controller (pilot.source: scripted; rsajax.crppo.scripted_lunar_expert),
-# so no model files are needed. The other settings are the paper's (spec-training.md).
-# For the paper's pilots (the released TD3 expert and BC models) use lunar_noisy.yaml etc.
+# The main job (`python -m rsajax.train`): a goal-blind Lunar Lander copilot trained with a
+# noisy surrogate pilot, from nothing but the repository. The pilot's expert is the
+# project's own (models/experts/lunar_lander.npz, pilot.source: project; docs/pilots.md).
+# The recipe is the paper-exact noisy preset (configs/paper/lunar_noisy.yaml: the
+# original code's training) with the goal hidden from the copilot (copilot.sees_goal:
+# false, what the paper claims) and gamma 0.999, the setting that buys back what hiding
+# the goal costs (docs/results.md, "What hiding the goal costs"; docs/training.md, "The
+# recipe").
+# On a CPU it collects the paper's update as the paper did (32 envs x 1024 steps); on an
+# accelerator the `on_accelerator` settings below apply (the same update, collected by
+# more envs), and the driver says so before it compiles.
 seed: 0
 total_steps: 100000000
 env:
@@ -11,19 +17,43 @@ env:
   fuel_term: true
 pilot:
   kind: noisy
-  source: scripted
+  source: project
   p_noise: 0.5
+  shared_draws: true
+copilot:
+  sees_goal: false
 ppo:
   rollout_steps: 1024
   minibatch_size: 256
   epochs: 4
-  warmup_steps: 100000
+  gamma: 0.999
+  gae_lambda: 0.95
+  clip: 0.2
+  clip_value_loss: true
+  ent_coef: 0.01
+  vf_coef: 0.5
+  max_grad_norm: 0.5
+  lr: 1.0e-3
+  adam_eps: 1.0e-5
+  lr_decay_factor: 0.31622776601
+  lr_decay_every: 20000000
+  warmup_steps: 98304
+  time_limit: terminal
+  loss_form: separate
 lagrange:
   method: lagrangian
-  init: 20.0
-  lr: 1e-3
+  init: 10.0
+  lr: 1.0e-3
   threshold: -50.0
-  start_step: 2000000
+  start_step: 1998848
 log:
   updates_per_chunk: 1
   checkpoint_every_chunks: 10
+on_accelerator:
+  - env.n_envs=2048
+  - ppo.rollout_steps=16
+  - env.stagger_start=true
+  - env.solver_unroll=8
+  - env.reset_pool=512
+  - log.updates_per_chunk=28
+  - log.checkpoint_every_chunks=4

@@ -527,13 +527,15 @@ def _finite(x: float) -> bool:
     return math.isfinite(x)
 
 
-def validate(config: TrainConfig, _with_accelerator: bool = True) -> None:
+def validate(config: TrainConfig) -> None:
     """Raise `ConfigError` naming the first bad key; pure checks, no files touched.
 
-    The `on_accelerator` entries are checked too (each must be a KEY=VALUE of a known key,
-    and the config with them applied must be valid), so a bad entry is found on a CPU."""
+    The `on_accelerator` entries are checked too (each must be a KEY=VALUE of a known key
+    with a value of its type), so a misspelt entry is found on a CPU; the checks between
+    keys run on the config they make where they apply (a CPU run that changes the world
+    with --set is not refused for its GPU settings)."""
     c = config
-    if _with_accelerator and c.on_accelerator:
+    if c.on_accelerator:
         for i, item in enumerate(c.on_accelerator):
             key = item.split("=", 1)[0].strip()
             _require(
@@ -542,8 +544,7 @@ def validate(config: TrainConfig, _with_accelerator: bool = True) -> None:
                 "cannot set on_accelerator itself",
             )
         try:
-            applied = _from_dict(TrainConfig, apply_overrides(to_dict(c), list(c.on_accelerator)))
-            validate(applied, _with_accelerator=False)
+            _from_dict(TrainConfig, apply_overrides(to_dict(c), list(c.on_accelerator)))
         except ConfigError as err:
             raise ConfigError(f"on_accelerator: {err}") from err
     _require(0 <= c.seed < 2**63, "seed", f"must be in [0, 2**63), got {c.seed}")

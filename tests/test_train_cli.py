@@ -230,6 +230,7 @@ def _scripted_constraint_run(monkeypatch, script):
 def test_best_feasible_copilot_is_the_least_residual_chunk_that_met_the_constraint(
     tmp_path, monkeypatch
 ):
+    from rsajax import copilot as copilot_lib
     from rsajax.checkpoint_io import load_model
 
     # updates 1-2 are warm-up (never chosen, though "met" with no residual); 4 has the
@@ -251,7 +252,9 @@ def test_best_feasible_copilot_is_the_least_residual_chunk_that_met_the_constrai
     saved, _ = ckpt.restore(at5, template, config)
     _, final_trees = load_model(full / "copilot.npz", kind="copilot")
     best_leaves = jax.tree.leaves(trees["policy"])
-    at5_leaves = [np.asarray(x) for x in jax.tree.leaves(saved.copilot.policy)]
+    # the file's layout: the trainer's gated copilot with the closed gate's goal rows dropped
+    at5_policy = copilot_lib.to_model_layout(jax.device_get(saved.copilot)).policy
+    at5_leaves = [np.asarray(x) for x in jax.tree.leaves(at5_policy)]
     final_leaves = jax.tree.leaves(final_trees["policy"])
     assert all(np.array_equal(a, b) for a, b in zip(best_leaves, at5_leaves, strict=True))
     assert not all(np.array_equal(a, b) for a, b in zip(best_leaves, final_leaves, strict=True))
