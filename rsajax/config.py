@@ -481,7 +481,10 @@ def load(
     if accelerator:
         # the preset's, or one given on the command line (applied after the preset's)
         given = _from_dict(TrainConfig, apply_overrides(data, list(overrides)))
-        data = apply_overrides(data, list(given.on_accelerator))
+        try:
+            data = apply_overrides(data, list(given.on_accelerator))
+        except ConfigError as err:
+            raise ConfigError(f"on_accelerator: {err}") from err
     data = apply_overrides(data, list(overrides))
     return from_dict(data)
 

@@ -177,6 +177,35 @@ def test_cli_writes_run_folder(tmp_path, capsys, monkeypatch):
     assert ckpt.latest(run_dir / "checkpoints").name == "update_00000002"
 
 
+def test_cli_names_the_device_before_compiling_and_applies_on_accelerator(
+    tmp_path, capsys, monkeypatch
+):
+    """The first lines say what JAX found and that the compile is next; on an accelerator
+    (faked here) the preset's on_accelerator settings apply and the run's saved config
+    holds them (the command line's --set still wins: env.n_envs=4 here); --cpu-settings
+    keeps the CPU's."""
+    monkeypatch.chdir(tmp_path)
+    argv = sets("total_steps=64", "log.progress=true", "on_accelerator=[log.keep_checkpoints=1]")
+    assert train.main(["--run-dir", "cpu", *argv]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("found cpu") and "on_accelerator" not in out[0]
+    assert out[1].startswith("compiling the training program")
+    assert C.load(tmp_path / "cpu" / "config.yaml").log.keep_checkpoints == 3
+
+    monkeypatch.setattr(train, "device_line", lambda: ("gpu: Fake Card (1 device)", True))
+    assert train.main(["--run-dir", "gpu", *argv]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("found gpu: Fake Card") and "(log.keep_checkpoints=1)" in out[0]
+    assert C.load(tmp_path / "gpu" / "config.yaml").log.keep_checkpoints == 1
+    assert train.main(["--run-dir", "kept", "--cpu-settings", *argv]) == 0
+    assert "on_accelerator settings" not in capsys.readouterr().out
+    assert C.load(tmp_path / "kept" / "config.yaml").log.keep_checkpoints == 3
+    # a bad entry is refused on any machine, naming it
+    bad = sets("on_accelerator=[env.n_envz=2]")
+    assert train.main(["--run-dir", "bad", *bad]) == 2
+    assert "on_accelerator: env.n_envz: unknown key" in capsys.readouterr().err
+
+
 def test_best_feasible_candidate_rules():
     def chunk(returns, episodes, residual, warmup=0.0):
         return {
