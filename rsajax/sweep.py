@@ -165,6 +165,13 @@ def run_sweep(
     trainer = make_sweep_trainer(runs)  # builds the pilots (reads model files) first
     record = _sweep_record(sweep, runs)
     batch = config_lib.derived(first).batch_size
+    where, _ = train_lib.device_line()
+    print(
+        f"found {where}; compiling {len(runs)} runs x {trainer.n_updates:,d} updates of "
+        f"{batch:,d} env steps in one program: the first progress line follows the first chunk",
+        file=out,
+        flush=True,
+    )
     if resume:
         path = ckpt.latest(ckpt_dir)
         meta = ckpt.read_meta(path)
