@@ -19,7 +19,7 @@ and yaw psi are the Z-Y-X Euler angles of Beard (2008), each wrapped to [-pi, pi
 velocity (u, v, w) = S R_mj^T v_world, rates (p, q, r) = S omega_body (MuJoCo's free joint
 keeps its angular velocity in the body frame). Thrust F_z is along NED body z (down
 positive, so hover is F_z = -m g) and becomes the MuJoCo body-z force -F_z; NED body
-torques tau become S tau in the MuJoCo body frame. tests/test_drone_frames.py checks
+torques tau become S tau in the MuJoCo body frame. tests/test_drone_world.py checks
 signs: flying north/east/up, rolling right, pitching nose-up, yawing to the east.
 
 Action (spec): a in [-1, 1]^4. Non-finite components are replaced by 0 (NaN never enters

@@ -9,15 +9,13 @@ Three worlds share one state, one physics and one observation (31 floats, see
 - `LUNAR_REACHER`: fly into a target circle (not in the observation); success when
   inside it, no end on coming to rest.
 
-Semantics follow /work/shared/docs/spec-lunar.md; the rigid-body physics is the
-Box2D-2.3-style solver of `lunar_physics`. Shapes are for one env; vmap for a batch.
-Actions are sanitised before use: NaN and +-inf become 0, then values are clipped to
-[-1, 1], so no bad number ever enters the state.
+Semantics follow the project's spec-lunar.md (shared/docs, beside the repository); the
+rigid-body physics is the Box2D-2.3-style solver of `lunar_physics`. Shapes are for one
+env; vmap for a batch. Actions are sanitised before use: NaN and +-inf become 0, then
+values are clipped to [-1, 1], so no bad number ever enters the state.
 """
 
 from __future__ import annotations
-
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -630,7 +628,3 @@ LUNAR_REACHER = LunarWorld("lunar_reacher", "reacher")
 def default_params() -> LunarParams:
     """The paper's constants with this project's solver effort."""
     return LunarParams()
-
-
-def _unused(_: Any) -> None:  # keep type checkers quiet about Any
-    return None

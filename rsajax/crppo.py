@@ -579,10 +579,8 @@ def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> 
         return _place_train_state(mesh, ts)
 
     def current_lambda(ts: TrainState) -> jax.Array:
-        if lag.method == "lagrangian":
+        if lag.method in ("lagrangian", "pid"):  # pid stores lambda's parameter too
             return losses.lagrange_multiplier(ts.lambda_param)
-        if lag.method == "pid":
-            return losses.lagrange_multiplier(ts.lambda_param)  # pid stores lambda's param too
         return ts.hyper.lambda_init
 
     # ---------------------------------------------------------------- rollout

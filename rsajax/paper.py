@@ -1,8 +1,8 @@
 """The paper's Tables I and II (Schaff & Walter, RSS 2020) as data.
 
-Source: /work/shared/docs/spec-training.md, "Scoring". Rows name the pilot the copilot was
-trained with ("none" = no copilot), columns the pilot flown; each pair flew 1000 episodes
-of the goal world (Lunar Lander, Drone Reacher).
+Source: the project's spec-training.md (shared/docs, beside the repository), "Scoring".
+Rows name the pilot the copilot was trained with ("none" = no copilot), columns the pilot
+flown; each pair flew 1000 episodes of the goal world (Lunar Lander, Drone Reacher).
 
 The drone table's return column is not the goal return this project computes: the
 released drone models, flown in the original simulator, reproduce the paper's rates

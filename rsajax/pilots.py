@@ -78,26 +78,6 @@ class Pilot(NamedTuple):
 # (observation size, action size, number of leading observation values the pilots read)
 WORLD_SIZES = {"lunar": (31, 2, 9), "drone": (15, 4, 15)}
 
-# The spec's normalisation constants (spec-lunar.md, spec-drone.md), used only while the
-# world modules do not exist; tests assert they equal rsajax.envs.{lunar,drone}.OBS_MEAN/STD.
-_SPEC_OBS_STATS = {
-    "lunar": (
-        [0.0024, 0.7034, 0.0347, -0.2975, -0.0375, -0.0126, 0.0528, 0.0550, -0.0248, -1.0000]
-        + [-0.0947, -0.7991, -0.0927, -0.6008, -0.0884, -0.3996, -0.0877, -0.1998, -0.0865]
-        + [0.0000, -0.0876, 0.1998, -0.0892, 0.3996, -0.0901, 0.6008, -0.0882, 0.7991]
-        + [-0.0827, 1.0000, -0.0851],
-        [0.3812, 0.4952, 0.6652, 0.3537, 0.5616, 0.4115, 0.2236, 0.2279, 0.5270, 0.0000]
-        + [0.1382, 0.0000, 0.1300, 0.0000, 0.1248, 0.0000, 0.1140, 0.0000, 0.1124, 0.0000]
-        + [0.1058, 0.0000, 0.1059, 0.0000, 0.1081, 0.0000, 0.1262, 0.0000, 0.1441, 0.0000]
-        + [0.1496],
-    ),
-    "drone": (
-        [0.0043, -0.0065, 0.0965, 0.7479, -0.0983, -2.4260, -0.0219, -0.0484, 0.3360]
-        + [-0.0124, -0.0320, 0.0437, 0.0000, 0.0000, 0.0570],
-        [0.2092, 0.2249, 0.0903, 4.4870, 4.4999, 4.6344, 0.4893, 0.2624, 2.6024, 0.2528]
-        + [0.2541, 0.5348, 0.3333, 0.3333, 0.0455],
-    ),
-}
 _STD_FLOOR = 0.01
 
 
@@ -107,20 +87,11 @@ def _check_world(world: str) -> None:
 
 
 def obs_normalisation(world: str) -> tuple[np.ndarray, np.ndarray]:
-    """``(mean[obs_size], scale[obs_size])`` float32 with ``scale = max(std, 0.01)``.
-
-    Taken from ``rsajax.envs.<world>`` (``OBS_MEAN``, ``OBS_STD``) when that module exists,
-    else from the spec's table above.
-    """
+    """``(mean[obs_size], scale[obs_size])`` float32 with ``scale = max(std, 0.01)``, from
+    ``rsajax.envs.<world>`` (``OBS_MEAN``, ``OBS_STD``)."""
     _check_world(world)
-    module_name = f"rsajax.envs.{world}"
-    try:
-        module = importlib.import_module(module_name)
-        mean, std = module.OBS_MEAN, module.OBS_STD
-    except ModuleNotFoundError as exc:
-        if exc.name != module_name:
-            raise
-        mean, std = _SPEC_OBS_STATS[world]
+    module = importlib.import_module(f"rsajax.envs.{world}")
+    mean, std = module.OBS_MEAN, module.OBS_STD
     mean = np.asarray(mean, dtype=np.float32)
     scale = np.maximum(np.asarray(std, dtype=np.float32), np.float32(_STD_FLOOR))
     return mean, scale

@@ -1,13 +1,12 @@
 """Rates, confidence intervals and standard errors for scored episodes.
 
-Plain numpy and the standard library (no scipy): the functions here run on the host after
-the jitted rollout and give the numbers the tables print.
+The functions here run on the host after the jitted rollout and give the numbers the
+tables print. The intervals are scipy's (`scipy.stats.binomtest(k, n).proportion_ci`).
 
 - `wilson_interval(k, n)`: the Wilson score interval of a binomial rate, the default
   interval of the reports (good coverage near 0 and 1, where Tables I and II have rates
   such as 0.003).
-- `clopper_pearson_interval(k, n)`: the exact (conservative) interval, from the binomial
-  tail sums by bisection.
+- `clopper_pearson_interval(k, n)`: the exact (conservative) interval.
 - `mean_and_standard_error(values)`: the sample mean and its standard error (ddof 1).
 - `summarize(result)`: the dictionary `python -m rsajax.evaluate --json` writes.
 """
@@ -45,81 +44,32 @@ def _check_counts(successes: int, trials: int) -> None:
         raise ValueError(f"successes must be in [0, trials={trials}], got {successes}")
 
 
-def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
-    """Wilson score interval for a binomial proportion k/n.
+def _proportion_ci(
+    successes: int, trials: int, confidence: float, method: str
+) -> tuple[float, float]:
+    from scipy.stats import binomtest
 
-    centre = (p + z^2/(2n)) / (1 + z^2/n),
-    half   = z / (1 + z^2/n) * sqrt(p(1-p)/n + z^2/(4n^2)).
-    """
     _check_counts(successes, trials)
-    z = normal_quantile(confidence)
-    n = float(trials)
-    p = successes / n
-    denom = 1.0 + z * z / n
-    centre = (p + z * z / (2.0 * n)) / denom
-    half = z / denom * math.sqrt(p * (1.0 - p) / n + z * z / (4.0 * n * n))
-    # At k = 0 or k = n the bound is exactly 0 or 1; rounding must not push it past.
-    low = 0.0 if successes == 0 else max(0.0, centre - half)
-    high = 1.0 if successes == trials else min(1.0, centre + half)
+    ci = binomtest(int(successes), int(trials)).proportion_ci(confidence, method=method)
+    # at k = 0 or k = n the bound is exactly 0 or 1; rounding must not move it
+    low = 0.0 if successes == 0 else max(0.0, float(ci.low))
+    high = 1.0 if successes == trials else min(1.0, float(ci.high))
     return low, high
 
 
-def _log_binom_pmf(k: int, n: int, p: float) -> float:
-    if p <= 0.0:
-        return 0.0 if k == 0 else -math.inf
-    if p >= 1.0:
-        return 0.0 if k == n else -math.inf
-    log_choose = math.lgamma(n + 1) - math.lgamma(k + 1) - math.lgamma(n - k + 1)
-    return log_choose + k * math.log(p) + (n - k) * math.log1p(-p)
-
-
-def _binom_cdf(k: int, n: int, p: float) -> float:
-    """P(X <= k) for X ~ Binomial(n, p), summed in log space (n up to ~1e5 is quick)."""
-    if k < 0:
-        return 0.0
-    if k >= n:
-        return 1.0
-    logs = np.array([_log_binom_pmf(i, n, p) for i in range(k + 1)])
-    top = logs.max()
-    if not np.isfinite(top):
-        return 0.0
-    return float(min(1.0, math.exp(top) * np.exp(logs - top).sum()))
-
-
-def _bisect(fn, target: float, increasing: bool) -> float:
-    """Solve fn(p) = target on [0, 1] for a monotone fn."""
-    low, high = 0.0, 1.0
-    for _ in range(80):  # 2^-80: far below float64's resolution near any p of interest
-        mid = 0.5 * (low + high)
-        value = fn(mid)
-        if (value < target) == increasing:
-            low = mid
-        else:
-            high = mid
-    return 0.5 * (low + high)
+def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion k/n:
+    centre = (p + z^2/(2n)) / (1 + z^2/n), half = z / (1 + z^2/n) sqrt(p(1-p)/n + z^2/(4n^2))."""
+    return _proportion_ci(successes, trials, confidence, "wilson")
 
 
 def clopper_pearson_interval(
     successes: int, trials: int, confidence: float = 0.95
 ) -> tuple[float, float]:
-    """Exact binomial interval: the p where a tail of the observed count has mass alpha/2.
-
-    lower: P(X >= k | p) = alpha/2 (0 when k = 0); upper: P(X <= k | p) = alpha/2
-    (1 when k = n). Equal to the beta-quantile form Beta(alpha/2; k, n-k+1),
-    Beta(1-alpha/2; k+1, n-k).
-    """
-    _check_counts(successes, trials)
-    alpha = 1.0 - confidence
-    k, n = successes, trials
-    if k == 0:
-        low = 0.0
-    else:  # P(X >= k) = 1 - cdf(k-1) grows with p
-        low = _bisect(lambda p: 1.0 - _binom_cdf(k - 1, n, p), alpha / 2.0, increasing=True)
-    if k == n:
-        high = 1.0
-    else:  # cdf(k) falls as p grows
-        high = _bisect(lambda p: _binom_cdf(k, n, p), alpha / 2.0, increasing=False)
-    return low, high
+    """Exact binomial interval: the p where a tail of the observed count has mass alpha/2
+    (0 below when k = 0, 1 above when k = n), i.e. Beta(alpha/2; k, n-k+1) and
+    Beta(1-alpha/2; k+1, n-k)."""
+    return _proportion_ci(successes, trials, confidence, "exact")
 
 
 def rate_standard_error(successes: int, trials: int) -> float:

@@ -178,7 +178,6 @@ def test_goal_blindness_through_the_worlds(world_name, family, goal, other):
 
 
 def test_fuel_term_by_hand():
-    pytest.importorskip("rsajax.envs.lunar")
     # pilot (1, 0): m = 1, s = 0; applied (0, 0.75): m = 0, s = 0.75
     # min(0, 0.3*(0-1) + 0.03*(0.75-0)) = -0.2775 (the copilot saved fuel: no pay)
     # pilot (0, 0), applied (1, 1): min(0, 0.3 + 0.03) = 0 (R_general already charges it)
@@ -191,7 +190,6 @@ def test_released_copilot_loads():
     path = SHARED / "rsa_release" / "pretrained_lunar" / "ckpts" / "100007936.pt"
     if not path.is_file():
         pytest.skip(f"release not found at {path}")
-    pytest.importorskip("rsajax.interop.rsa")
     params, lambda_param = cp.load_released(path, "lunar")
     assert params.full_obs and params.action_size == 2
     obs = jnp.zeros((2, 31))

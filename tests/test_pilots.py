@@ -86,13 +86,32 @@ def rollout(pilot, n_envs, n_steps, obs_size=31, seed=0):
 # Normalisation constants
 
 
+# The spec's normalisation constants as spec-lunar.md and spec-drone.md print them: the
+# reference the world modules' OBS_MEAN/OBS_STD and the pilots' normalisation must equal.
+SPEC_OBS_STATS = {
+    "lunar": (
+        [0.0024, 0.7034, 0.0347, -0.2975, -0.0375, -0.0126, 0.0528, 0.0550, -0.0248, -1.0000]
+        + [-0.0947, -0.7991, -0.0927, -0.6008, -0.0884, -0.3996, -0.0877, -0.1998, -0.0865]
+        + [0.0000, -0.0876, 0.1998, -0.0892, 0.3996, -0.0901, 0.6008, -0.0882, 0.7991]
+        + [-0.0827, 1.0000, -0.0851],
+        [0.3812, 0.4952, 0.6652, 0.3537, 0.5616, 0.4115, 0.2236, 0.2279, 0.5270, 0.0000]
+        + [0.1382, 0.0000, 0.1300, 0.0000, 0.1248, 0.0000, 0.1140, 0.0000, 0.1124, 0.0000]
+        + [0.1058, 0.0000, 0.1059, 0.0000, 0.1081, 0.0000, 0.1262, 0.0000, 0.1441, 0.0000]
+        + [0.1496],
+    ),
+    "drone": (
+        [0.0043, -0.0065, 0.0965, 0.7479, -0.0983, -2.4260, -0.0219, -0.0484, 0.3360]
+        + [-0.0124, -0.0320, 0.0437, 0.0000, 0.0000, 0.0570],
+        [0.2092, 0.2249, 0.0903, 4.4870, 4.4999, 4.6344, 0.4893, 0.2624, 2.6024, 0.2528]
+        + [0.2541, 0.5348, 0.3333, 0.3333, 0.0455],
+    ),
+}
+
+
 @pytest.mark.parametrize("world", ["lunar", "drone"])
 def test_spec_table_equals_world_module_constants(world):
-    try:
-        module = importlib.import_module(f"rsajax.envs.{world}")
-    except ModuleNotFoundError:
-        pytest.skip(f"rsajax.envs.{world} does not exist yet; pilots use the spec table")
-    mean, std = pilots._SPEC_OBS_STATS[world]
+    module = importlib.import_module(f"rsajax.envs.{world}")
+    mean, std = SPEC_OBS_STATS[world]
     np.testing.assert_allclose(module.OBS_MEAN, mean, atol=1e-6)
     np.testing.assert_allclose(module.OBS_STD, std, atol=1e-6)
     got_mean, got_scale = pilots.obs_normalisation(world)
@@ -128,7 +147,7 @@ def test_release_stores_the_spec_normalisation(world, file):
 
 
 def np_normalised(obs, world, n_read):
-    mean, scale = pilots._SPEC_OBS_STATS[world]
+    mean, scale = SPEC_OBS_STATS[world]
     mean = np.asarray(mean, np.float32)[:n_read]
     scale = np.maximum(np.asarray(scale, np.float32), 0.01)[:n_read]
     return (np.asarray(obs)[:, :n_read] - mean) / scale

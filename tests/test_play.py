@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 from flax import struct
 
+from rsajax import bc, play
 from rsajax import input as rinput
-from rsajax import play
 
 pygame = pytest.importorskip("pygame")
 pygame.display.init()  # key names <-> codes need the video subsystem (dummy driver here)
@@ -292,7 +292,6 @@ def test_script_parser_builds_key_events():
 
 
 def test_recording_round_trips_into_bc_dataset(tmp_path):
-    bc = pytest.importorskip("rsajax.bc", reason="rsajax.bc (the pilots worker's) not present")
     folder = tmp_path / "demos"
     recorder = play.EpisodeRecorder(folder, "lunar_toy", pilot_name="tester")
     loop = play.PlayLoop(toy_stepper(), 3, end_hold_s=0.0, auto_start=True, on_episode_end=recorder)
@@ -323,7 +322,6 @@ def test_recording_round_trips_into_bc_dataset(tmp_path):
 @pytest.mark.slow
 def test_recorded_folder_trains_a_bc_pilot(tmp_path):
     """The BC trainer takes a recorded folder as it is and its pilot imitates the person."""
-    bc = pytest.importorskip("rsajax.bc", reason="rsajax.bc (the pilots worker's) not present")
     folder = tmp_path / "demos"
     recorder = play.EpisodeRecorder(folder, "lunar_toy", pilot_name="tester")
     loop = play.PlayLoop(toy_stepper(), 4, end_hold_s=0.0, auto_start=True, on_episode_end=recorder)
