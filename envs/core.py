@@ -157,17 +157,32 @@ def brax_env(world: World, params: Any | None = None):
     Brax's `Env.reset(rng)` / `Env.step(state, action)` take no params; the returned
     object closes over them. Brax's own auto-reset wrapper caches the first state; this
     project's loops use `autoreset_step` instead. Brax is imported only here.
+
+    The worlds count their steps in `info["steps"]`, the key Brax's `EpisodeWrapper` counts
+    in too: Brax sees the world's count as `info["world_steps"]`, so that its episode
+    limit counts agent steps once (tests/test_brax_env.py).
     """
     from brax.envs.base import Env
 
     bound = world.default_params() if params is None else params
 
+    def to_brax(state: State, wrapper_steps: Any = None) -> State:
+        info = dict(state.info)
+        info["world_steps"] = info.pop("steps")
+        if wrapper_steps is not None:
+            info["steps"] = wrapper_steps
+        return state.replace(info=info)
+
     class BraxAdapter(Env):
         def reset(self, rng: jax.Array) -> State:
-            return world.reset(rng, bound)
+            return to_brax(world.reset(rng, bound))
 
         def step(self, state: State, action: jax.Array) -> State:
-            return world.step(state, action, bound)
+            info = dict(state.info)
+            wrapper_steps = info.pop("steps", None)
+            info["steps"] = info.pop("world_steps")
+            stepped = world.step(state.replace(info=info), action, bound)
+            return to_brax(stepped, wrapper_steps)
 
         @property
         def observation_size(self) -> int:

@@ -1,8 +1,8 @@
 """`render(world_name, state, params) -> np.ndarray [H, W, 3] uint8` for every world.
 
 Dispatches on the world name: the lunar worlds draw with `render_lunar` (numpy
-rasterisation, 600 x 400, no pygame), the drone worlds with `render_drone` where that
-module exists. A batched state needs `env_index` (which env to draw).
+rasterisation, 600 x 400, no pygame), the drone worlds with `render_drone` (MuJoCo's
+renderer). A batched state needs `env_index` (which env to draw).
 """
 
 from __future__ import annotations
@@ -30,22 +30,14 @@ def _module(world_name: str):
         raise ValueError(
             f"no renderer for world {world_name!r}; renderable worlds: {', '.join(_RENDERERS)}"
         )
-    try:
-        return importlib.import_module(f"{__package__}.{_RENDERERS[world_name]}")
-    except ModuleNotFoundError as exc:
-        if exc.name and exc.name.endswith(_RENDERERS[world_name]):
-            raise NotImplementedError(
-                f"world {world_name!r} has no renderer yet (rsajax.envs.{_RENDERERS[world_name]}"
-                " is missing)"
-            ) from None
-        raise
+    return importlib.import_module(f"{__package__}.{_RENDERERS[world_name]}")
 
 
 def renderable(world_name: str) -> bool:
     """Whether `render` can draw this world in this installation."""
     try:
         _module(world_name)
-    except (ValueError, NotImplementedError):
+    except (ValueError, ImportError):  # not a world with a renderer, or MuJoCo's missing
         return False
     return True
 

@@ -17,6 +17,7 @@ Conventions (time-major rollout arrays, T steps x n envs):
 
 from __future__ import annotations
 
+import chex
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -65,6 +66,9 @@ def gae(
     The advantage recursion stops at every episode end (the next row is another
     episode). Returns (advantages [T, n], value targets = advantages + values).
     """
+    chex.assert_rank(rewards, 2)
+    chex.assert_equal_shape([rewards, values, terminated, truncated, truncation_values])
+    chex.assert_shape(last_values, rewards.shape[1:])
     f32 = jnp.float32
     rewards, values = rewards.astype(f32), values.astype(f32)
     terminated = terminated.astype(f32)
