@@ -27,6 +27,14 @@ Run folder:
 `python -m rsajax.export RUN` writes every run's copilot.npz from the sweep's latest
 checkpoint (`export_sweep`), e.g. after a stop or for a sweep copied back from a GPU.
 
+Several processes (hosts, or GPUs of one host) share a sweep's runs with
+`--process-index I --process-count N`: process I trains runs I, I+N, I+2N, ... as its own
+vmapped program and keeps its checkpoints in RUN/checkpoints/part_I_of_N/; the runs need
+no collective between them, so the processes need not see each other. Every process
+writes into the same run folder (one folder per run, and the same RUN/sweep.yaml), so
+RUN must be a folder they all reach (a shared file system across hosts). A resume must
+use the same N; `python -m rsajax.export RUN` exports every part.
+
 Exit codes as rsajax.train: 2 config, 3 non-finite loss (the run is named), 4 checkpoint,
 5 I/O, 130 SIGINT (checkpoint saved).
 """
@@ -44,7 +52,15 @@ import yaml
 from rsajax import config as config_lib
 from rsajax import train as train_lib
 
-__all__ = ["SweepTrainer", "make_sweep_trainer", "run_sweep", "export_sweep", "main"]
+__all__ = [
+    "SweepTrainer",
+    "make_sweep_trainer",
+    "run_sweep",
+    "export_sweep",
+    "part_runs",
+    "checkpoint_dir",
+    "main",
+]
 
 SWEEP_FILE = "sweep.yaml"
 RUNS_AXIS = "runs"  # the vmap axis of the sweep's runs (crppo.any_across reads it)
@@ -106,6 +122,32 @@ def make_sweep_trainer(runs: list[tuple[str, config_lib.TrainConfig]]) -> SweepT
     return SweepTrainer(runs)
 
 
+def part_runs(runs: list, part: tuple[int, int]) -> list:
+    """The runs process `part[0]` of `part[1]` trains: every N-th run from its index."""
+    index, count = part
+    if count < 1 or not 0 <= index < count:
+        raise config_lib.ConfigError(
+            f"--process-index {index} --process-count {count}: need 0 <= index < count"
+        )
+    if count > len(runs):
+        raise config_lib.ConfigError(
+            f"--process-count {count}: more processes than the sweep's {len(runs)} runs"
+        )
+    return runs[index::count]
+
+
+def checkpoint_dir(run_dir: str | Path, part: tuple[int, int] = (0, 1)) -> Path:
+    """RUN/checkpoints for a sweep trained by one process, RUN/checkpoints/part_I_of_N for
+    process I of N."""
+    root = Path(run_dir) / "checkpoints"
+    return root if part[1] == 1 else root / f"part_{part[0]}_of_{part[1]}"
+
+
+def _part_dirs(run_dir: Path) -> list[Path]:
+    root = run_dir / "checkpoints"
+    return sorted(root.glob("part_*_of_*")) if root.is_dir() else []
+
+
 def _member(state, i: int):
     import jax
 
@@ -138,6 +180,31 @@ def _config_diffs(a: dict, b: dict) -> list[str]:
     return ckpt._config_differences(ckpt._with_defaults(a), b)
 
 
+def _check_part_checkpoints(run_dir: Path, part: tuple[int, int], resume: bool) -> None:
+    """As `train.check_checkpoints`, for the checkpoints of this process's part: a fresh
+    start over any checkpoint of the sweep is refused, a resume needs this part's, and a
+    resume with another process count is refused naming both counts."""
+    from rsajax import checkpoint as ckpt
+
+    single = ckpt.list_checkpoints(run_dir / "checkpoints")
+    parts = [p for p in _part_dirs(run_dir) if ckpt.list_checkpoints(p)]
+    if not resume:
+        if single or parts:
+            raise ckpt.CheckpointError(
+                f"{run_dir} already holds checkpoints; pass --resume to continue it or choose "
+                "another --run-dir"
+            )
+        return
+    counts = sorted({int(p.name.rsplit("_of_", 1)[1]) for p in parts} | ({1} if single else set()))
+    if counts and counts != [part[1]]:
+        raise ckpt.CheckpointError(
+            f"--resume: {run_dir} was trained by {', '.join(map(str, counts))} process(es), "
+            f"this resume has --process-count {part[1]}; resume with the same count"
+        )
+    if ckpt.latest(checkpoint_dir(run_dir, part)) is None:
+        raise ckpt.CheckpointError(f"--resume: no checkpoint in {checkpoint_dir(run_dir, part)}")
+
+
 def run_sweep(
     sweep: config_lib.SweepConfig,
     runs: list[tuple[str, config_lib.TrainConfig]],
@@ -145,8 +212,10 @@ def run_sweep(
     resume: bool = False,
     max_chunks: int | None = None,
     out=None,
+    part: tuple[int, int] = (0, 1),
 ):
-    """Train (or resume) every run of a sweep into `run_dir`. Returns (stacked state, code)."""
+    """Train (or resume) every run of a sweep into `run_dir`, or with `part` = (I, N) the
+    runs of process I of N (`part_runs`). Returns (stacked state, code)."""
     import jax
 
     from rsajax import checkpoint as ckpt
@@ -154,8 +223,10 @@ def run_sweep(
 
     out = sys.stdout if out is None else out
     run_dir = Path(run_dir)
-    ckpt_dir = run_dir / "checkpoints"
-    train_lib.check_checkpoints(run_dir, resume)
+    all_runs = runs
+    runs = part_runs(runs, part)
+    ckpt_dir = checkpoint_dir(run_dir, part)
+    _check_part_checkpoints(run_dir, part, resume)
     ckpt.git_commit()  # the commit of the code loaded now is what the runs record
     run_dir.mkdir(parents=True, exist_ok=True)
     names = [name for name, _ in runs]
@@ -164,6 +235,8 @@ def run_sweep(
     folders = [run_dir / name for name in names]
     trainer = make_sweep_trainer(runs)  # builds the pilots (reads model files) first
     record = _sweep_record(sweep, runs)
+    if part[1] > 1:
+        record["part"] = list(part)
     batch = config_lib.derived(first).batch_size
     where, _ = train_lib.device_line()
     print(
@@ -199,7 +272,9 @@ def run_sweep(
                 (folder / stale).unlink(missing_ok=True)
             (folder / train_lib.BEST_COPILOT_FILE).unlink(missing_ok=True)
         config_lib.save(config, folder / "config.yaml")
-    (run_dir / SWEEP_FILE).write_text(yaml.safe_dump(record, sort_keys=False))
+    # every process of a split sweep writes the same file: the whole sweep's record
+    _write_atomically(run_dir / SWEEP_FILE, yaml.safe_dump(_sweep_record(sweep, all_runs),
+                                                           sort_keys=False))  # fmt: skip
 
     writers = [None] * len(runs)
     if first.log.tensorboard:
@@ -286,14 +361,26 @@ def run_sweep(
     return state, exit_code
 
 
+def _write_atomically(path: Path, text: str) -> None:
+    import os
+
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(text)
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def is_sweep_folder(path: str | Path) -> bool:
     return (Path(path) / SWEEP_FILE).is_file()
 
 
 def export_sweep(run_dir: str | Path) -> list[Path]:
     """Write RUN/<run>/copilot.npz for every run of a sweep folder from its latest
-    checkpoint (the configs come from RUN/sweep.yaml; nothing is compiled). Refuses to
-    overwrite a run's existing copilot.npz (rsajax.export.ExportError)."""
+    checkpoint (each part's, for a sweep split over processes; the configs come from the
+    checkpoints' records; nothing is compiled). Refuses to overwrite a run's existing
+    copilot.npz (rsajax.export.ExportError)."""
     import jax
 
     from rsajax import checkpoint as ckpt
@@ -302,26 +389,35 @@ def export_sweep(run_dir: str | Path) -> list[Path]:
     run_dir = Path(run_dir)
     try:
         record = yaml.safe_load((run_dir / SWEEP_FILE).read_text())
-        runs = [(name, config_lib.from_dict(c)) for name, c in record["runs"].items()]
+        all_runs = [(name, config_lib.from_dict(c)) for name, c in record["runs"].items()]
     except (OSError, yaml.YAMLError, KeyError, TypeError, AttributeError) as err:
         raise ExportError(f"{run_dir / SWEEP_FILE}: unreadable sweep record ({err!r})") from err
-    path = ckpt.latest(run_dir / "checkpoints")
-    if path is None:
-        raise ExportError(f"{run_dir}: holds no complete checkpoint under checkpoints/")
-    targets = [run_dir / name / COPILOT_FILE for name, _ in runs]
+    sources = _part_dirs(run_dir) or [run_dir / "checkpoints"]
+    jobs = []
+    for folder in sources:
+        path = ckpt.latest(folder)
+        if path is None:
+            raise ExportError(f"{folder}: holds no complete checkpoint")
+        saved = ckpt.read_meta(path).get("extra", {}).get("sweep", {}).get("runs", {})
+        by_name = dict(all_runs)
+        runs = [(name, by_name[name]) for name in saved if name in by_name] or all_runs
+        jobs.append((path, runs))
+    targets = [run_dir / name / COPILOT_FILE for _, runs in jobs for name, _ in runs]
     existing = [str(t) for t in targets if t.exists()]
     if existing:
         raise ExportError(f"{', '.join(existing)}: already exist(s); move them away first")
-    trainer = make_sweep_trainer(runs)
-    try:
-        state, _ = ckpt.restore(path, jax.eval_shape(trainer.init, trainer.keys()), runs[0][1])
-    except ckpt.CheckpointError as error:
-        raise ExportError(str(error)) from error
     written = []
-    for i, ((_, config), target) in enumerate(zip(runs, targets, strict=True)):
-        target.parent.mkdir(exist_ok=True)
-        extra = {"checkpoint": path.name, "sweep": str(run_dir)}
-        written.append(write_copilot(target, config, _member(state, i), extra))
+    for path, runs in jobs:
+        trainer = make_sweep_trainer(runs)
+        try:
+            state, _ = ckpt.restore(path, jax.eval_shape(trainer.init, trainer.keys()), runs[0][1])
+        except ckpt.CheckpointError as error:
+            raise ExportError(str(error)) from error
+        for i, (name, config) in enumerate(runs):
+            target = run_dir / name / COPILOT_FILE
+            target.parent.mkdir(exist_ok=True)
+            extra = {"checkpoint": path.name, "sweep": str(run_dir)}
+            written.append(write_copilot(target, config, _member(state, i), extra))
     return written
 
 
@@ -359,6 +455,18 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--run-dir", default="runs/sweep", help="output folder (default runs/sweep)")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     p.add_argument("--print-config", action="store_true", help="print the runs' configs, exit")
+    p.add_argument(
+        "--process-index",
+        type=int,
+        default=0,
+        help="this process's share of the runs (with --process-count N: runs I, I+N, ...)",
+    )
+    p.add_argument(
+        "--process-count",
+        type=int,
+        default=1,
+        help="processes that share the sweep's runs (each starts with its own index)",
+    )
     return p
 
 
@@ -370,7 +478,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.print_config:
             print(yaml.safe_dump(_sweep_record(sweep, runs), sort_keys=False))
             return 0
-        return run_sweep(sweep, runs, args.run_dir, resume=args.resume)[1]
+        part = (args.process_index, args.process_count)
+        return run_sweep(sweep, runs, args.run_dir, resume=args.resume, part=part)[1]
 
     return train_lib.exit_code_of(call)
 

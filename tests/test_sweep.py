@@ -180,3 +180,71 @@ def test_lunar_3x3_preset_is_the_three_paper_copilots_times_three_seeds():
         alone = C.load(REPO / "configs" / f"{name[:-3]}.yaml", [f"seed={config.seed}"])
         assert config == alone  # each run is the preset itself, nothing else changed
     assert [c.lagrange.threshold for _, c in runs[::3]] == [-40.0, -50.0, -155.0]
+
+
+def _metric_lines(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line]
+
+
+@pytest.mark.slow  # two subprocesses, each compiling its own two-run program
+def test_a_sweep_split_over_two_processes_gives_each_run_its_one_process_result(tmp_path):
+    """Four runs over two processes (`--process-index I --process-count 2`, run at the same
+    time, writing one sweep folder): each run's every metric line equals the one-process
+    sweep's, to the rounding of vmapping 2 runs instead of 4; `rsajax.export` exports both
+    parts; a resume with another process count is refused naming both counts."""
+    import os
+    import subprocess
+
+    from rsajax.export import main as export_main
+
+    path = _sweep_file(tmp_path, seeds=(0, 1), **MEMBERS)
+    one = tmp_path / "one"
+    spec, runs = C.load_sweep(path)
+    _, code = sweep.run_sweep(spec, runs, one)
+    assert code == 0
+    split = tmp_path / "split"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    argv = [sys.executable, "-m", "rsajax.sweep", "--config", str(path), "--run-dir", str(split)]
+    procs = [
+        subprocess.Popen([*argv, "--process-index", str(i), "--process-count", "2"], env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        for i in range(2)
+    ]  # fmt: skip
+    outputs = [p.communicate(timeout=900)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outputs
+    assert sorted(q.name for q in (split / "checkpoints").iterdir()) == [
+        "part_0_of_2",
+        "part_1_of_2",
+    ]
+    record = yaml.safe_load((split / "sweep.yaml").read_text())
+    assert list(record["runs"]) == [name for name, _ in runs]  # the whole sweep's record
+    for name, _ in runs:
+        got, want = (
+            _metric_lines(split / name / "metrics.jsonl"),
+            _metric_lines(one / name / "metrics.jsonl"),
+        )
+        assert [r["update"] for r in got] == [r["update"] for r in want]
+        for g, w in zip(got, want, strict=True):
+            for k in ("episode_return", "value_loss", "lambda", "constraint_margin"):
+                np.testing.assert_allclose(g[k], w[k], rtol=2e-5, atol=1e-6, err_msg=f"{name} {k}")
+    # the finished runs wrote their copilots; export from the parts' checkpoints too
+    for name, _ in runs:
+        (split / name / "copilot.npz").unlink()
+    assert export_main([str(split)]) == 0
+    assert all((split / name / "copilot.npz").is_file() for name, _ in runs)
+    with pytest.raises(Exception, match="trained by 2 process"):
+        sweep.run_sweep(spec, runs, split, resume=True, part=(0, 3))
+    with pytest.raises(Exception, match="already holds checkpoints"):
+        sweep.run_sweep(spec, runs, split, part=(0, 2))
+
+
+def test_part_runs_splits_every_nth_run_and_refuses_bad_counts():
+    runs = [(f"r{i}", None) for i in range(5)]
+    assert [n for n, _ in sweep.part_runs(runs, (0, 2))] == ["r0", "r2", "r4"]
+    assert [n for n, _ in sweep.part_runs(runs, (1, 2))] == ["r1", "r3"]
+    assert sweep.part_runs(runs, (0, 1)) == runs
+    for bad in ((2, 2), (-1, 2), (0, 0), (0, 6)):
+        with pytest.raises(C.ConfigError):
+            sweep.part_runs(runs, bad)
+    assert sweep.checkpoint_dir("RUN").as_posix() == "RUN/checkpoints"
+    assert sweep.checkpoint_dir("RUN", (1, 3)).as_posix() == "RUN/checkpoints/part_1_of_3"
