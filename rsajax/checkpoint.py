@@ -123,9 +123,16 @@ def _as_tree(leaves: list[np.ndarray]) -> dict:
 
 
 def _checkpointer():
+    """orbax's checkpointer, acting for this process alone: checkpoints hold host arrays
+    (gathered first where a run spans several processes; rsajax.distributed), written by
+    process 0 and read by each process by itself, so no orbax barrier may wait for the
+    others."""
     import orbax.checkpoint as ocp
 
-    return ocp, ocp.Checkpointer(ocp.StandardCheckpointHandler())
+    me = jax.process_index()
+    alone = ocp.options.MultiprocessingOptions(primary_host=me, active_processes={me})
+    handler = ocp.StandardCheckpointHandler(multiprocessing_options=alone)
+    return ocp, ocp.Checkpointer(handler, multiprocessing_options=alone)
 
 
 def list_checkpoints(ckpt_dir: str | Path) -> list[Path]:
@@ -289,9 +296,8 @@ def restore(path: str | Path, template: Any, config: config_lib.TrainConfig) -> 
             f"{meta.get('git_commit')}, now {git_commit()})"
         )
     ocp, checkpointer = _checkpointer()
-    abstract = _as_tree(
-        [jax.ShapeDtypeStruct(tuple(t["shape"]), np.dtype(t["dtype"])) for t in table]
-    )
+    # host (numpy) targets: restored on this process alone, whatever devices the run spans
+    abstract = _as_tree([np.zeros(tuple(t["shape"]), np.dtype(t["dtype"])) for t in table])
     try:
         restored = checkpointer.restore(path / "state", args=ocp.args.StandardRestore(abstract))
     except Exception as err:  # orbax/tensorstore raise many types for damaged files
@@ -299,5 +305,10 @@ def restore(path: str | Path, template: Any, config: config_lib.TrainConfig) -> 
     leaves = [np.asarray(restored[f"leaf_{i:05d}"]) for i in range(len(table))]
     if _digest(leaves) != meta.get("sha256"):
         raise CheckpointError(f"checkpoint {path}: state does not match its SHA-256 (corrupt)")
-    state = jax.tree.unflatten(treedef, [jax.numpy.asarray(x) for x in leaves])
+    if jax.process_count() > 1:
+        # host arrays: every process passes the same values, which the jitted trainer
+        # splits over the mesh (device arrays of one process could not span the others)
+        state = jax.tree.unflatten(treedef, leaves)
+    else:
+        state = jax.tree.unflatten(treedef, [jax.numpy.asarray(x) for x in leaves])
     return state, meta

@@ -68,7 +68,14 @@ def write_copilot(
     from rsajax.checkpoint_io import save_model
     from rsajax.copilot import to_model_layout
 
-    host = jax.device_get(state)
+    # only what the file holds comes to the host: the copilot and three scalars, all
+    # replicated (the env-batched state may be split over several processes' devices)
+    host = state.replace(
+        copilot=jax.device_get(state.copilot),
+        lambda_param=np.asarray(state.lambda_param),
+        env_steps=np.asarray(state.env_steps),
+        update=np.asarray(state.update),
+    )
     layout = to_model_layout(host.copilot)  # a closed goal gate: the goal rows dropped
     trees = {
         "policy": jax.tree.map(np.asarray, layout.policy),

@@ -21,6 +21,10 @@ constraint (mean return >= d) with the least mean residual so far
 - A non-finite loss stops the run with exit code 3, naming the update and the metric;
   the last good checkpoint is kept (nothing is saved from the bad chunk).
 - SIGINT (Ctrl-C) finishes the running chunk, saves a checkpoint and exits with 130.
+- Several processes (`--coordinator host:port --num-processes N --process-id I`, one per
+  host or GPU; rsajax.distributed) train one run over all their devices; process 0 writes
+  the run folder. A process that dies makes the others exit with code 6, naming the last
+  good checkpoint; a resume needs the same process and device counts.
 - Config problems exit with code 2 before anything is compiled; an unusable checkpoint
   with 4; an I/O error (unwritable run folder, disk full) with 5, keeping the last good
   checkpoint.
@@ -31,6 +35,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import signal
 import sys
 import time
@@ -234,7 +239,8 @@ def checkpoint_after_chunk(save, state, interrupted: InterruptFlag, finished: bo
     if interrupted.raised or finished or chunks % every == 0:
         path = save(state)
         if interrupted.raised:
-            print(f"saved {path}; continue with --resume", file=out, flush=True)
+            where = path if path is not None else "by process 0"
+            print(f"saved {where}; continue with --resume", file=out, flush=True)
             return True
     return False
 
@@ -270,6 +276,25 @@ def _truncate_metrics(path: Path, last_update: int) -> None:
     tmp.replace(path)
 
 
+def _check_processes(meta: dict, path: Path) -> None:
+    """Refuse (CheckpointError) a resume with another process or device count than the
+    checkpoint was written with (the env split, and so the run, would differ)."""
+    import jax
+
+    from rsajax import checkpoint as ckpt
+    from rsajax import distributed
+
+    extra = meta.get("extra", {})
+    saved = (extra.get("processes", 1), extra.get("devices"))
+    now = (distributed.process_count(), len(jax.devices()))
+    if saved[0] != now[0] or (saved[1] is not None and saved[1] != now[1]):
+        raise ckpt.CheckpointError(
+            f"{path} was written by {saved[0]} process(es) with {saved[1]} device(s) in "
+            f"all; this resume has {now[0]} process(es) with {now[1]}: resume with the "
+            "same processes and devices"
+        )
+
+
 def run(
     config: config_lib.TrainConfig,
     run_dir: str | Path,
@@ -280,26 +305,30 @@ def run(
     """Train (or resume) into `run_dir`. Returns (final train state, exit code).
 
     `max_chunks` stops after that many chunks this call (tests use it to simulate a stop).
+    With several processes (rsajax.distributed) every process calls this with the same
+    arguments; process 0 alone writes the run folder.
     """
     import jax
 
     from rsajax import checkpoint as ckpt
+    from rsajax import crppo, distributed
 
     out = sys.stdout if out is None else out
-    from rsajax import crppo
-
+    main = distributed.is_main()
+    several = distributed.process_count() > 1
     run_dir = Path(run_dir)
     ckpt_dir = run_dir / "checkpoints"
     metrics_path = run_dir / "metrics.jsonl"
     check_checkpoints(run_dir, resume)
     ckpt.git_commit()  # the commit of the code loaded now is what the run records
 
-    # an unwritable run folder fails here, before anything is compiled (OSError -> exit 5)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if not resume and metrics_path.exists():
-        # lines of an earlier start that never reached a checkpoint (it was killed):
-        # this fresh start replaces them rather than appending after them
-        metrics_path.unlink()
+    if main:
+        # an unwritable run folder fails here, before anything is compiled (OSError -> 5)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        if not resume and metrics_path.exists():
+            # lines of an earlier start that never reached a checkpoint (it was killed):
+            # this fresh start replaces them rather than appending after them
+            metrics_path.unlink()
     d = config_lib.derived(config)
     trainer = crppo.make_trainer(config)  # builds pilot (reads model files) before compiling
     key = jax.random.PRNGKey(config.seed)
@@ -313,7 +342,9 @@ def run(
     if resume:
         path = ckpt.latest(ckpt_dir)
         state, meta = ckpt.restore(path, jax.eval_shape(trainer.init, key), config)
-        _truncate_metrics(metrics_path, meta["update"])
+        _check_processes(meta, path)
+        if main:
+            _truncate_metrics(metrics_path, meta["update"])
         print(
             f"resumed from {path} (update {meta['update']}, {meta['env_steps']:,d} steps)", file=out
         )
@@ -323,25 +354,29 @@ def run(
     # a resumed run compares against what it found before the stop; replayed chunks
     # reproduce the same candidates, so nothing is found twice
     best = _read_best(best_path) if resume else None
-    config_lib.save(config, run_dir / "config.yaml")  # after restore: a refusal changes nothing
-    if not resume:
-        best_path.unlink(missing_ok=True)
-        (run_dir / BEST_COPILOT_FILE).unlink(missing_ok=True)
+    if main:
+        config_lib.save(config, run_dir / "config.yaml")  # after restore: a refusal changes nothing
+        if not resume:
+            best_path.unlink(missing_ok=True)
+            (run_dir / BEST_COPILOT_FILE).unlink(missing_ok=True)
 
     writer = None
-    if config.log.tensorboard:
+    if config.log.tensorboard and main:
         from tensorboardX import SummaryWriter
 
         writer = SummaryWriter(str(run_dir / "tb"))
 
     def save_checkpoint(state):
-        update = int(state.update)
+        host = distributed.gather(state)  # every process: the env-split state is gathered
+        if not main:
+            return None
         return ckpt.save(
             ckpt_dir,
-            jax.device_get(state),
+            host,
             config,
-            update,
-            int(state.env_steps),
+            int(host.update),
+            int(host.env_steps),
+            extra={"processes": distributed.process_count(), "devices": len(jax.devices())},
             keep=config.log.keep_checkpoints,
         )
 
@@ -356,8 +391,20 @@ def run(
                 break
             n = min(config.log.updates_per_chunk, trainer.n_updates - int(state.update))
             t0 = time.time()
-            new_state, metrics = trainer.run_chunk(state, n)
-            metrics = {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
+            try:
+                new_state, metrics = trainer.run_chunk(state, n)
+                metrics = {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
+            except jax.errors.JaxRuntimeError as error:
+                if not several:
+                    raise
+                last = ckpt.latest(ckpt_dir)
+                raise distributed.PeerLost(
+                    f"process {distributed.process_index()} of {distributed.process_count()}: "
+                    f"a collective failed in the chunk after update {int(state.update)}, so "
+                    f"another process has most likely died ({str(error).splitlines()[0]}). "
+                    f"Last good checkpoint: {last if last else 'none'}; start every process "
+                    "again with --resume"
+                ) from error
             elapsed = time.time() - t0
             if chunks > 0:  # the first chunk compiles; keep it out of the rate
                 steps_timed += n * d.batch_size
@@ -372,13 +419,16 @@ def run(
                 )
             state = new_state
             chunks += 1
-            rows = _rows(metrics, time.time() - start_wall)
-            write_metric_rows(run_dir, rows, writer)
-            if config.log.best_feasible:
-                best = keep_if_best(run_dir, config, state, metrics, best)
-            if config.log.progress:
-                rate = steps_timed / seconds_timed if seconds_timed > 0 else None
-                print(format_progress(rows[-1], d.total_steps, rate), file=out, flush=True)
+            if main:
+                rows = _rows(metrics, time.time() - start_wall)
+                write_metric_rows(run_dir, rows, writer)
+                if config.log.best_feasible:
+                    best = keep_if_best(run_dir, config, state, metrics, best)
+                if config.log.progress:
+                    rate = steps_timed / seconds_timed if seconds_timed > 0 else None
+                    print(format_progress(rows[-1], d.total_steps, rate), file=out, flush=True)
+            # a SIGINT to any process stops them all after this chunk
+            interrupted.raised = distributed.any_process(interrupted.raised)
             finished = int(state.update) >= trainer.n_updates
             every = config.log.checkpoint_every_chunks
             if checkpoint_after_chunk(
@@ -389,11 +439,14 @@ def run(
     except TrainingStopped as err:
         print(f"error: {err}", file=sys.stderr, flush=True)
         exit_code = 3
+    except distributed.PeerLost as err:
+        print(f"error: {err}", file=sys.stderr, flush=True)
+        exit_code = 6
     finally:
         if writer is not None:
             writer.close()
         interrupted.restore()
-    if exit_code == 0 and int(state.update) >= trainer.n_updates:
+    if exit_code == 0 and int(state.update) >= trainer.n_updates and main:
         # the finished run's copilot as one small model file for evaluate/play/study
         from rsajax.export import COPILOT_FILE, write_copilot
 
@@ -440,6 +493,23 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="on an accelerator, ignore the preset's on_accelerator settings",
     )
+    g = p.add_argument_group(
+        "several processes (one per host or GPU; docs/training.md, 'Several devices and hosts')"
+    )
+    g.add_argument("--coordinator", default=None, help="host:port of process 0")
+    g.add_argument("--num-processes", type=int, default=None, help="processes of the run")
+    g.add_argument("--process-id", type=int, default=None, help="this process's index")
+    g.add_argument(
+        "--distributed",
+        action="store_true",
+        help="let JAX find the processes itself (SLURM, Open MPI, Kubernetes)",
+    )
+    g.add_argument(
+        "--heartbeat-timeout",
+        type=int,
+        default=100,
+        help="seconds without a heartbeat after which a process counts as dead (default 100)",
+    )
     return p
 
 
@@ -455,15 +525,43 @@ def device_line() -> tuple[str, bool]:
     return f"{backend}: {kind} ({count})", backend != "cpu"
 
 
+def _start_processes(args) -> int:
+    """jax.distributed for --coordinator/--num-processes/--process-id (or the RSAJAX_*
+    variables, or --distributed); the process count (1 when alone)."""
+    from rsajax import distributed
+
+    distributed.initialize(
+        args.coordinator,
+        args.num_processes,
+        args.process_id,
+        auto=args.distributed,
+        heartbeat_timeout_s=args.heartbeat_timeout,
+    )
+    return distributed.process_count()
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
+        processes = _start_processes(args)
+    except ValueError as err:
+        print(f"config error: {err}", file=sys.stderr)
+        return 2
+    overrides = list(args.set)
+    if processes > 1 and not any(o.split("=", 1)[0].strip() == "n_devices" for o in overrides):
+        # several processes train one run only over all their devices
+        overrides.append("n_devices=0")
+    try:
         where, accelerator = device_line()
         use_accelerator = accelerator and not args.cpu_settings
-        config = config_lib.load(args.config, args.set, accelerator=use_accelerator)
+        config = config_lib.load(args.config, overrides, accelerator=use_accelerator)
     except config_lib.ConfigError as err:
         print(f"config error: {err}", file=sys.stderr)
         return 2
+    if processes > 1:
+        from rsajax import distributed
+
+        where += f", process {distributed.process_index()} of {processes}"
     if not args.print_config:
         extra = config_lib.accelerator_overrides(config)
         if use_accelerator and extra:
@@ -479,7 +577,14 @@ def main(argv: list[str] | None = None) -> int:
 
         print(yaml.safe_dump(config_lib.to_dict(config), sort_keys=False))
         return 0
-    return exit_code_of(lambda: run(config, args.run_dir, resume=args.resume)[1])
+    code = exit_code_of(lambda: run(config, args.run_dir, resume=args.resume)[1])
+    if processes > 1 and code == 6:
+        # a peer died: JAX's shutdown at exit would wait for it and then abort; leave now,
+        # with the error already printed
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
 
 
 def exit_code_of(call) -> int:
