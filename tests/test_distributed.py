@@ -92,6 +92,19 @@ def test_two_processes_train_as_one_and_only_process_0_writes(tmp_path):
     # the saved config says what ran: every device of both processes
     assert "n_devices: 0" in (two / "config.yaml").read_text()
 
+    # stopped after 3 updates and resumed by both processes: the uninterrupted run's lines
+    split = tmp_path / "split"
+    codes, out = _finish(_start(split, 2, _sets("total_steps=192")))
+    assert codes == [0, 0], out
+    codes, out = _finish(_start(split, 2, sets, "--resume"))
+    assert codes == [0, 0], out
+    resumed = _rows(split)
+    assert [r["update"] for r in resumed] == list(range(1, 7))
+    for r, g in zip(resumed, got, strict=True):
+        assert {k: v for k, v in r.items() if k != "wall_s"} == {
+            k: v for k, v in g.items() if k != "wall_s"
+        }
+
 
 def test_a_dead_process_is_named_and_the_checkpoint_resumes(tmp_path, capsys):
     run = tmp_path / "run"
