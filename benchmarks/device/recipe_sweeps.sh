@@ -3,6 +3,8 @@
 #   recipe:   configs/sweep_lunar_recipe.yaml       (45 runs, 100M steps each; default)
 #   table1:   configs/paper/sweep_lunar_table1.yaml (24 runs, 100M steps each)
 #   ablation: configs/ablation_lunar_noisy.yaml     (33 runs, 40.4M steps each)
+#   wide:     configs/sweep_lunar_wide.yaml         (4 runs, 100.7M steps each, at the wide
+#             shape its header gives through ENVS, ROLL, CHUNK, UNROLL and EXTRA)
 # each run with the paper's update (32768 transitions, 4 epochs of 128 minibatches of
 # 256) collected as 2048 envs x 16 steps. Run from the repository root through `device`,
 # carrying .gpu (the release's lunar models in .gpu/rsa_release):
@@ -32,10 +34,11 @@ GPU_SET=(--set env.n_envs="${ENVS:-2048}" --set ppo.rollout_steps="${ROLL:-16}"
          --set log.tensorboard=false)
 declare -A SWEEP=([table1]=configs/paper/sweep_lunar_table1.yaml
                   [ablation]=configs/ablation_lunar_noisy.yaml
-                  [recipe]=configs/sweep_lunar_recipe.yaml)
+                  [recipe]=configs/sweep_lunar_recipe.yaml
+                  [wide]=configs/sweep_lunar_wide.yaml)
 # 3052 and 1232 updates of 32768 steps: whole chunks of 28, so no second compile
 declare -A STEPS=([table1]="${STEPS_TABLE1:-100007936}" [ablation]="${STEPS_ABLATION:-40370176}"
-                  [recipe]="${STEPS_RECIPE:-100007936}")
+                  [recipe]="${STEPS_RECIPE:-100007936}" [wide]="${STEPS_WIDE:-100663296}")
 NAMES=${NAMES:-recipe}
 prepare() {  # $1 name: resume flag on stdout
     local run="runs/$1"
