@@ -40,6 +40,7 @@ def make_rollout(config, pilot=None):
 
     from rsajax import copilot as cp
     from rsajax import crppo, losses, pilots
+    from rsajax.envs import core
     from rsajax.networks import gaussian_log_prob, gaussian_sample
 
     world, params = crppo.make_config_world(config.env)  # as the trainer steps it
@@ -54,7 +55,7 @@ def make_rollout(config, pilot=None):
         # first state and the rollout can be checked against the trainer's
         _, k_cop, k_env, k_pinit, k_pact = jax.random.split(key, 5)
         copilot = cp.init_copilot(k_cop, family, world.observation_size, world.action_size, hidden)
-        env_state = crppo.make_reset_pool(world, params, k_env, n_envs)
+        env_state = core.make_reset_pool(world, params, k_env, n_envs)
         env_state = env_state.replace(info={**env_state.info, "final_obs": env_state.obs})
         pilot_state = pilot.init(k_pinit, n_envs)
         pilot_action, pilot_state = pilot.act(pilot.params, pilot_state, env_state.obs, k_pact)
@@ -73,11 +74,11 @@ def make_rollout(config, pilot=None):
         residual = jnp.clip(raw, -cp.RESIDUAL_LIMIT, cp.RESIDUAL_LIMIT)
         applied = cp.apply_residual(pilot_action, residual)
         if pool_size:  # env.reset_pool, as the trainer's rollout does it
-            stepped, pool_used = crppo.pooled_autoreset_step(
+            stepped, pool_used = core.pooled_autoreset_step(
                 world, env_state, applied, params, pool, pool_used
             )
         else:
-            stepped = crppo.batched_autoreset_step(world, env_state, applied, params)
+            stepped = core.batched_autoreset_step(world, env_state, applied, params)
         reward = stepped.reward
         if fuel:
             reward = reward + crppo.fuel_term(applied, pilot_action)
@@ -105,7 +106,7 @@ def make_rollout(config, pilot=None):
         pool = None
         if pool_size:  # made per call, as the trainer makes one per rollout
             key, k_pool = jax.random.split(key)
-            pool = crppo.make_reset_pool(world, params, k_pool, pool_size)
+            pool = core.make_reset_pool(world, params, k_pool, pool_size)
         carry, sums = jax.lax.scan(
             functools.partial(one_step, pool=pool),
             (carry, jnp.zeros((), jnp.int32)),

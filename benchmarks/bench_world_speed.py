@@ -1,7 +1,7 @@
 """World env steps per second against the number of envs (no networks, no learning).
 
 For each world and env count: one jitted `lax.scan` of the trainer's own batched
-auto-reset step (`rsajax.crppo.batched_autoreset_step`, resets computed only in steps
+auto-reset step (`rsajax.envs.core.batched_autoreset_step`, resets computed only in steps
 where some env finished) under uniform random actions in [-1, 1]. The scan runs
 `--env-steps / n_envs` steps (clipped to [--min-length, --max-length]), so every call
 does about the same work. Compilation is timed apart; the figure is the median of
@@ -32,9 +32,9 @@ def scan_length(n_envs: int, env_steps: int, lo: int, hi: int) -> int:
 
 def measure(world_name: str, n_envs: int, length: int, repeats: int) -> dict:
     import jax
-    from rsajax.envs import make
 
-    from rsajax.crppo import batched_autoreset_step
+    from rsajax.envs import make
+    from rsajax.envs.core import batched_autoreset_step
 
     world, params = make(world_name)
     act = world.action_size

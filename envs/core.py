@@ -30,11 +30,14 @@ constants, a pytree, so it can be vmapped or randomised per env.
 
 `autoreset_step` is the one place where episodes restart: it draws a fresh key for
 every reset (no cached first state) and keeps the finished episode's last observation
-in `info["final_obs"]`.
+in `info["final_obs"]`. Its batched forms (`batched_autoreset_step`, and
+`pooled_autoreset_step` over states made ahead by `make_reset_pool`) share its merge of
+the finished and the fresh episodes and give the same bits as `vmap(autoreset_step)`.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Protocol
 
 import jax
@@ -45,6 +48,10 @@ __all__ = [
     "State",
     "World",
     "autoreset_step",
+    "batched_autoreset_step",
+    "pooled_autoreset_step",
+    "make_reset_pool",
+    "any_across",
     "brax_env",
     "first_info",
     "OUTCOME_KEYS",
@@ -129,26 +136,121 @@ def autoreset_step(world: World, state: State, action: jax.Array, params: Any) -
     episode that just ended (so a rollout records them), while `obs`,
     `pipeline_state` and the counters are those of the new episode's first state.
     The last observation of the finished episode is in `info["final_obs"]`, for
-    bootstrapping truncated episodes. Shapes as for one env; vmap for a batch.
+    bootstrapping truncated episodes. Shapes as for one env; vmap for a batch (or use
+    `batched_autoreset_step`, which gives the same bits and skips unneeded resets).
     """
     stepped = world.step(state, action, params)
     rng, reset_key = jax.random.split(stepped.info["rng"])
     fresh = world.reset(reset_key, params)
-    done = stepped.done > 0.5
+    return _restart_finished(stepped, fresh, stepped.done > 0.5, rng)
 
-    def pick(new, old):  # done is a scalar per env, so it broadcasts over any leaf
-        return jnp.where(done, new, old)
 
-    merged_pipeline = jax.tree.map(pick, fresh.pipeline_state, stepped.pipeline_state)
-    merged_obs = jnp.where(done, fresh.obs, stepped.obs)
+def _where_envs(mask: jax.Array, new: Any, old: Any) -> Any:
+    """`new` where `mask` else `old`, for one leaf: `mask` [] for one env or [n] for a
+    batch whose leaves are [n, ...] (it broadcasts over the leaf's trailing axes)."""
+    return jnp.where(mask.reshape(mask.shape + (1,) * (old.ndim - 1)), new, old)
+
+
+def _restart_finished(stepped: State, fresh: State, done: jax.Array, rng: jax.Array) -> State:
+    """`stepped` with the envs where `done` replaced by `fresh` (one env: `done` [];
+    a batch: [n], leaves [n, ...]); the finished episodes' flags and last obs are kept for
+    this transition, and the unfinished envs draw their next step from `rng`."""
+
+    def pick(new, old):
+        return _where_envs(done, new, old)
+
+    pipeline = jax.tree.map(pick, fresh.pipeline_state, stepped.pipeline_state)
     info = dict(stepped.info)
     for k, v in fresh.info.items():
         if k in OUTCOME_KEYS or k in ("terminated", "truncated"):
-            continue  # keep the finished episode's flags for this transition
+            continue  # the finished episode's flags stay with this transition
         info[k] = jax.tree.map(pick, v, stepped.info[k])
-    info["rng"] = jnp.where(done, fresh.info["rng"], rng)
+    info["rng"] = pick(fresh.info["rng"], rng)
     info["final_obs"] = stepped.obs
-    return stepped.replace(pipeline_state=merged_pipeline, obs=merged_obs, info=info)
+    return stepped.replace(pipeline_state=pipeline, obs=pick(fresh.obs, stepped.obs), info=info)
+
+
+# ------------------------------------------------------------------ batches of envs
+
+
+def any_across(flag: jax.Array, axis_name: str | None) -> jax.Array:
+    """`flag` ([] bool) or-ed over the members of an outer `vmap(..., axis_name=...)`, so a
+    `lax.cond` on it stays a branch under that vmap instead of becoming a select that runs
+    both sides (a sweep's runs then skip the resets together)."""
+    if axis_name is None:
+        return flag
+    return jax.lax.psum(flag.astype(jnp.int32), axis_name) > 0
+
+
+def _step_batch(world: World, state: State, action: jax.Array, params: Any):
+    """One step of every env: (stepped, rng [n, 2] the envs' next keys, reset_key [n, 2]
+    the keys a reset in this step would use, done [n] bool), the keys split as
+    `autoreset_step` splits them."""
+    stepped = jax.vmap(world.step, in_axes=(0, 0, None))(state, action, params)
+    keys = jax.vmap(jax.random.split)(stepped.info["rng"])  # [n, 2, 2]
+    return stepped, keys[:, 0], keys[:, 1], stepped.done > 0.5
+
+
+def batched_autoreset_step(
+    world: World, state: State, action: jax.Array, params: Any, axis_name: str | None = None
+) -> State:
+    """`autoreset_step` for a batch of envs, bit-identical to `jax.vmap(autoreset_step)`,
+    but the resets are only computed in steps where some env finished (a `lax.cond` on
+    the whole batch; resetting a lander costs a physics step, and most steps end no
+    episode). state leaves [n, ...], action [n, act].
+    Under an outer vmap (over seeds) the cond becomes a select and both sides run,
+    unless that vmap's `axis_name` is given (`any_across`)."""
+    stepped, rng, reset_key, done = _step_batch(world, state, action, params)
+
+    def with_resets(_):
+        fresh = jax.vmap(world.reset, in_axes=(0, None))(reset_key, params)
+        return _restart_finished(stepped, fresh, done, rng)
+
+    def without_resets(_):
+        info = dict(stepped.info)
+        info["rng"] = rng
+        info["final_obs"] = stepped.obs
+        return stepped.replace(info=info)
+
+    return jax.lax.cond(any_across(jnp.any(done), axis_name), with_resets, without_resets, None)
+
+
+def make_reset_pool(world: World, params: Any, key: jax.Array, size: int) -> State:
+    """`size` fresh env states ([size, ...]), each from its own key split from `key`."""
+    return jax.vmap(world.reset, in_axes=(0, None))(jax.random.split(key, size), params)
+
+
+def pooled_autoreset_step(
+    world: World,
+    state: State,
+    action: jax.Array,
+    params: Any,
+    pool: State,
+    used: jax.Array,
+    axis_name: str | None = None,
+) -> tuple[State, jax.Array]:
+    """`batched_autoreset_step` whose finished envs restart from `pool` (states made
+    ahead by `make_reset_pool`, [P, ...]) instead of resetting in this step.
+
+    `used` ([] int32) counts the pool's entries taken so far; the envs that finish in
+    this step take the next ones in env order, each entry once. Envs beyond the pool's
+    end reset from their own keys as `batched_autoreset_step` does, in a `lax.cond`
+    that runs only when the pool is short. Returns (state, used)."""
+    stepped, rng, reset_key, done = _step_batch(world, state, action, params)
+    pool_size = pool.obs.shape[0]
+    entry = used + jnp.cumsum(done.astype(jnp.int32)) - 1  # [n]: the pool entry each takes
+    short = done & (entry >= pool_size)
+    taken = jax.tree.map(lambda x: x[jnp.clip(entry, 0, pool_size - 1)], pool)
+
+    def beyond_the_pool(_):
+        fresh = jax.vmap(world.reset, in_axes=(0, None))(reset_key, params)
+        return jax.tree.map(functools.partial(_where_envs, short), fresh, taken)
+
+    fresh = jax.lax.cond(
+        any_across(jnp.any(short), axis_name), beyond_the_pool, lambda _: taken, None
+    )
+    used = used + jnp.sum(done.astype(jnp.int32))
+    return _restart_finished(stepped, fresh, done, rng), used
 
 
 def brax_env(world: World, params: Any | None = None):

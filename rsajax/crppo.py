@@ -28,23 +28,26 @@ all-reduced (the "devices" section below; docs/training.md, "Several devices and
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from flax import struct
-from jax.sharding import Mesh, NamedSharding
-from jax.sharding import PartitionSpec as P
 
 from rsajax import copilot as cp
-from rsajax import losses, pilots
+from rsajax import losses, pilots, sharding
 from rsajax.config import LogConfig, TrainConfig, derived
-from rsajax.envs import OUTCOME_KEYS, core
+from rsajax.envs import core
 from rsajax.envs import make as make_world
+from rsajax.envs.core import (
+    any_across,
+    batched_autoreset_step,
+    make_reset_pool,
+    pooled_autoreset_step,
+)
 from rsajax.networks import gaussian_entropy, gaussian_log_prob, gaussian_sample
+from rsajax.sharding import env_mesh
 
 __all__ = [
     "TrainState",
@@ -57,11 +60,6 @@ __all__ = [
     "project_expert",
     "make_config_world",
     "fuel_term",
-    "batched_autoreset_step",
-    "make_reset_pool",
-    "pooled_autoreset_step",
-    "any_across",
-    "env_mesh",
     "METRIC_NAMES",
 ]
 
@@ -332,95 +330,6 @@ def make_pilot(config: TrainConfig, world, world_params):
     raise ConfigError(f"pilot.kind: {pc.kind!r} is not available for world {config.env.name!r}")
 
 
-def any_across(flag: jax.Array, axis_name: str | None) -> jax.Array:
-    """`flag` ([] bool) or-ed over the members of an outer `vmap(..., axis_name=...)`, so a
-    `lax.cond` on it stays a branch under that vmap instead of becoming a select that runs
-    both sides (the sweep's runs then skip the resets together)."""
-    if axis_name is None:
-        return flag
-    return jax.lax.psum(flag.astype(jnp.int32), axis_name) > 0
-
-
-def batched_autoreset_step(world, state, action, params, axis_name: str | None = None):
-    """`envs.core.autoreset_step` for a batch of envs, bit-identical to
-    `jax.vmap(autoreset_step)`, but the resets are only computed in steps where some
-    env finished (a `lax.cond` on the whole batch; resetting a lander costs a physics
-    step, and most steps end no episode). state leaves [n, ...], action [n, act].
-    Under an outer vmap (over seeds) the cond becomes a select and both sides run,
-    unless that vmap's `axis_name` is given (`any_across`)."""
-    stepped, rng, reset_key, done = _step_batch(world, state, action, params)
-
-    def with_resets(_):
-        fresh = jax.vmap(world.reset, in_axes=(0, None))(reset_key, params)
-        return _restart_finished(stepped, fresh, done, rng)
-
-    def without_resets(_):
-        info = dict(stepped.info)
-        info["rng"] = rng
-        info["final_obs"] = stepped.obs
-        return stepped.replace(info=info)
-
-    return jax.lax.cond(any_across(jnp.any(done), axis_name), with_resets, without_resets, None)
-
-
-def _step_batch(world, state, action, params):
-    """One step of every env: (stepped, rng [n, 2] the envs' next keys, reset_key [n, 2]
-    the keys a reset in this step would use, done [n] bool)."""
-    stepped = jax.vmap(world.step, in_axes=(0, 0, None))(state, action, params)
-    keys = jax.vmap(jax.random.split)(stepped.info["rng"])  # [n, 2, 2]
-    return stepped, keys[:, 0], keys[:, 1], stepped.done > 0.5
-
-
-def _where_envs(mask, new, old):
-    """new where mask ([n] bool) else old, for one [n, ...] leaf."""
-    return jnp.where(mask.reshape(mask.shape + (1,) * (old.ndim - 1)), new, old)
-
-
-def _restart_finished(stepped, fresh, done, rng):
-    """`stepped` with the envs where `done` replaced by `fresh` (both [n, ...]), the
-    finished episodes' flags and last obs kept for this transition."""
-    pick = functools.partial(_where_envs, done)
-    pipeline = jax.tree.map(pick, fresh.pipeline_state, stepped.pipeline_state)
-    info = dict(stepped.info)
-    for k, v in fresh.info.items():
-        if k in OUTCOME_KEYS or k in ("terminated", "truncated"):
-            continue  # the finished episode's flags stay with this transition
-        info[k] = jax.tree.map(pick, v, stepped.info[k])
-    info["rng"] = pick(fresh.info["rng"], rng)
-    info["final_obs"] = stepped.obs
-    return stepped.replace(pipeline_state=pipeline, obs=pick(fresh.obs, stepped.obs), info=info)
-
-
-def make_reset_pool(world, params, key: jax.Array, size: int):
-    """`size` fresh env states ([size, ...]), each from its own key split from `key`."""
-    return jax.vmap(world.reset, in_axes=(0, None))(jax.random.split(key, size), params)
-
-
-def pooled_autoreset_step(world, state, action, params, pool, used, axis_name=None):
-    """`batched_autoreset_step` whose finished envs restart from `pool` (states made
-    ahead by `make_reset_pool`, [P, ...]) instead of resetting in this step.
-
-    `used` ([] int32) counts the pool's entries taken so far; the envs that finish in
-    this step take the next ones in env order, each entry once. Envs beyond the pool's
-    end reset from their own keys as `batched_autoreset_step` does, in a `lax.cond`
-    that runs only when the pool is short. Returns (state, used)."""
-    stepped, rng, reset_key, done = _step_batch(world, state, action, params)
-    pool_size = pool.obs.shape[0]
-    entry = used + jnp.cumsum(done.astype(jnp.int32)) - 1  # [n]: the pool entry each takes
-    short = done & (entry >= pool_size)
-    taken = jax.tree.map(lambda x: x[jnp.clip(entry, 0, pool_size - 1)], pool)
-
-    def beyond_the_pool(_):
-        fresh = jax.vmap(world.reset, in_axes=(0, None))(reset_key, params)
-        return jax.tree.map(functools.partial(_where_envs, short), fresh, taken)
-
-    fresh = jax.lax.cond(
-        any_across(jnp.any(short), axis_name), beyond_the_pool, lambda _: taken, None
-    )
-    used = used + jnp.sum(done.astype(jnp.int32))
-    return _restart_finished(stepped, fresh, done, rng), used
-
-
 def fuel_term(applied_action: jax.Array, pilot_action: jax.Array) -> jax.Array:
     """The lunar copilot's fuel term min(0, 0.3*(m_applied - m_pilot) + 0.03*(s_applied -
     s_pilot)) (spec-lunar.md): added to R_general, which already charges the applied
@@ -440,58 +349,14 @@ def _adam(eps: float, max_grad_norm: float | None = None):
     return optax.chain(*parts, optax.scale_by_adam(eps=eps))
 
 
-# ----------------------------------------------------------------------------- devices
-#
-# Data parallelism is left to GSPMD: the env-batched arrays are constrained to be split
-# along their env axis over a 1-D mesh ("envs"), everything else (params, optimiser
-# state, keys, counters) to be replicated. XLA then runs each device's envs locally and
-# turns the minibatch means (loss, advantage normalisation, metrics) into all-reduces;
-# the updated params come out identical on every device. With one device no constraint
-# is added at all, so the single-device program is exactly the unsharded one.
-
-ENV_AXIS = "envs"
-# TrainState fields whose leaves lead with the env axis [n_envs, ...]
+# TrainState fields whose leaves lead with the env axis [n_envs, ...] (split over devices)
 _ENV_BATCHED_FIELDS = ("env_state", "pilot_state", "pilot_action", "episode_return",
                        "episode_cost_return")  # fmt: skip
 
 
-def env_mesh(config: TrainConfig) -> Mesh | None:
-    """The mesh of `config.n_devices` devices (0: all of `jax.devices()`) with the one
-    axis "envs", or None for a single device. Raises ConfigError when more devices are
-    asked for than exist or the envs / minibatches do not split evenly."""
-    from rsajax.config import ConfigError, check_device_split
-
-    available = jax.devices()
-    n = config.n_devices or len(available)
-    if n > len(available):
-        raise ConfigError(
-            f"n_devices: {n} requested, {len(available)} available ({available[0].platform})"
-        )
-    check_device_split(config, n)
-    if n == 1:
-        return None
-    return Mesh(np.asarray(available[:n]), (ENV_AXIS,))
-
-
-def _constrain(mesh: Mesh | None, tree: Any, spec: P) -> Any:
-    if mesh is None:
-        return tree
-    sharding = NamedSharding(mesh, spec)
-    return jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, sharding), tree)
-
-
-def _over_envs(mesh: Mesh | None, tree: Any, axis: int = 0) -> Any:
-    """Split every leaf of `tree` along `axis` (its env / batch axis) over the mesh."""
-    return _constrain(mesh, tree, P(*([None] * axis), ENV_AXIS))
-
-
-def _place_train_state(mesh: Mesh | None, ts: TrainState) -> TrainState:
-    """Env-batched fields split over the devices, the rest replicated."""
-    if mesh is None:
-        return ts
-    batched = {f: _over_envs(mesh, getattr(ts, f)) for f in _ENV_BATCHED_FIELDS}
-    rest = _constrain(mesh, ts.replace(**{f: None for f in _ENV_BATCHED_FIELDS}), P())
-    return rest.replace(**batched)
+def _place_train_state(mesh, ts: TrainState) -> TrainState:
+    """Env-batched fields split over the devices, the rest replicated (rsajax.sharding)."""
+    return sharding.place(mesh, ts, _ENV_BATCHED_FIELDS)
 
 
 _TRAINERS: dict = {}
@@ -668,7 +533,8 @@ def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> 
                 ep_cost * (1.0 - done),
             )
             # each device keeps stepping its own envs (and records their transitions)
-            return (_over_envs(mesh, carry), pool_used), _over_envs(mesh, transition)
+            over_envs = sharding.over_envs
+            return (over_envs(mesh, carry), pool_used), over_envs(mesh, transition)
 
         carry = (ts.env_state, ts.pilot_state, ts.pilot_action, ts.episode_return,
                  ts.episode_cost_return)  # fmt: skip
@@ -819,7 +685,7 @@ def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> 
             # each device takes its share of every minibatch: the gradient of the mean
             # loss becomes a sum of per-device parts (an all-reduce); the minibatches
             # themselves hold the same transitions as on one device
-            shuffled = _over_envs(mesh, shuffled, axis=1)
+            shuffled = sharding.over_envs(mesh, shuffled, axis=1)
             return jax.lax.scan(minibatch_step, carry, (shuffled, jax.random.split(k_mb, n_mb)))
 
         key, k_epochs = jax.random.split(ts.key)

@@ -63,7 +63,7 @@ __all__ = [
 ]
 
 SWEEP_FILE = "sweep.yaml"
-RUNS_AXIS = "runs"  # the vmap axis of the sweep's runs (crppo.any_across reads it)
+RUNS_AXIS = "runs"  # the vmap axis of the sweep's runs (envs.core.any_across reads it)
 
 
 class SweepTrainer:

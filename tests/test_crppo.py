@@ -11,6 +11,7 @@ import pytest
 from rsajax import config as C
 from rsajax import copilot as cp
 from rsajax import crppo
+from rsajax.envs import core
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from tiny_affine import TINY_AFFINE  # noqa: E402
@@ -208,7 +209,7 @@ def test_batched_autoreset_matches_core_autoreset():
                                                      params)  # fmt: skip
     state = state.replace(info={**state.info, "final_obs": state.obs})
     ref_step = jax.jit(jax.vmap(lambda s, a: autoreset_step(world, s, a, params)))
-    new_step = jax.jit(lambda s, a: crppo.batched_autoreset_step(world, s, a, params))
+    new_step = jax.jit(lambda s, a: core.batched_autoreset_step(world, s, a, params))
     ref, new = state, state
     ends = 0
     for t in range(12):
@@ -241,9 +242,9 @@ def test_pooled_autoreset_takes_each_pool_entry_once(pool_size):
     go on are stepped exactly as without a pool."""
     n = 6
     world, params, state = _affine_batch(n)
-    pool = crppo.make_reset_pool(world, params, jax.random.PRNGKey(9), pool_size)
-    plain_step = jax.jit(lambda s, a: crppo.batched_autoreset_step(world, s, a, params))
-    pool_step = jax.jit(lambda s, a, u: crppo.pooled_autoreset_step(world, s, a, params, pool, u))
+    pool = core.make_reset_pool(world, params, jax.random.PRNGKey(9), pool_size)
+    plain_step = jax.jit(lambda s, a: core.batched_autoreset_step(world, s, a, params))
+    pool_step = jax.jit(lambda s, a, u: core.pooled_autoreset_step(world, s, a, params, pool, u))
     used, ends, from_pool, beyond = jnp.zeros((), jnp.int32), 0, 0, 0
     for t in range(12):
         action = jax.random.uniform(jax.random.PRNGKey(t), (n, 2), minval=-1.0, maxval=1.0)

@@ -1,4 +1,4 @@
-"""Data-parallel training over several devices (config `n_devices`, crppo.env_mesh).
+"""Data-parallel training over several devices (config `n_devices`, sharding.env_mesh).
 
 XLA's host platform only splits into several CPU devices when
 `--xla_force_host_platform_device_count` is set before jax is imported, so the
