@@ -173,7 +173,12 @@ def record_pilots(out: Path, lunar: bool) -> None:
             overrides = [*overrides, "env.fuel_term=false"]  # the lander's term alone
         config = C.load(None, overrides)
         world, params = crppo.make_config_world(config.env)
-        pilot = crppo.make_pilot(config, world, params)
+        if hasattr(crppo, "make_pilot"):  # before issue 22's pilot factory
+            pilot = crppo.make_pilot(config, world, params)
+        else:
+            from rsajax.pilot_factory import pilot_from_config
+
+            pilot = pilot_from_config(config, params)
         records[f"config:{name}"] = roll(pilot, sizes[name.split("_")[0]])
     loads = [("lunar_lander", k) for k in ("expert", "laggy", "noisy", "imitation", "zero")]
     loads += [("drone_reacher", k) for k in ("expert", "noisy", "imitation")]

@@ -70,11 +70,11 @@ def _networks(config, pilot=None):
     import jax
 
     from rsajax import copilot as cp
-    from rsajax import crppo
+    from rsajax import crppo, pilot_factory
 
     world, params = crppo.make_config_world(config.env)
     if pilot is None:
-        pilot = crppo.make_pilot(config, world, params)
+        pilot = pilot_factory.pilot_from_config(config, params)
     family = cp.world_family(config.env.name)
     copilot = cp.init_copilot(
         jax.random.PRNGKey(0),

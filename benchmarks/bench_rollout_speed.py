@@ -10,7 +10,7 @@ trainer's own rollout values.
 
 For each config and env count: one jitted `lax.scan` of `--length` steps (default:
 `--env-steps / n_envs`, clipped), compiled apart, median of `--repeats` calls.
-The pilot and world are the config's (`crppo.make_pilot`), the copilot a fresh one.
+The pilot and world are the config's (`pilot_factory.pilot_from_config`), the copilot a fresh one.
 
     python benchmarks/bench_rollout_speed.py --json rollout.json
     python benchmarks/bench_rollout_speed.py --configs configs/affine_test.yaml --n-envs 8
@@ -37,16 +37,16 @@ def make_rollout(config, pilot=None):
     no step is dead code): the sums of reward, value and log-probability."""
     import jax
     import jax.numpy as jnp
+    from rsajax.envs import core
 
     from rsajax import copilot as cp
-    from rsajax import crppo, losses, pilots
-    from rsajax.envs import core
+    from rsajax import crppo, losses, pilot_factory, pilots
     from rsajax.networks import gaussian_log_prob, gaussian_sample
 
     world, params = crppo.make_config_world(config.env)  # as the trainer steps it
     family = cp.world_family(config.env.name)
     if pilot is None:
-        pilot = crppo.make_pilot(config, world, params)
+        pilot = pilot_factory.pilot_from_config(config, params)
     n_envs, fuel = config.env.n_envs, config.env.fuel_term
     hidden = tuple(config.ppo.hidden)
 

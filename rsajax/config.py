@@ -100,9 +100,15 @@ class PilotConfig:
     source: str = "release"
     """Where the expert / BC models come from: "release" (the paper's .pt files under
     `release_dir`), "project" (this project's own expert, trained with Brax's PPO and
-    shipped in models/experts/: lunar_lander.npz, drone_reacher.npz) or "scripted" (a
-    hand-written controller, lunar only). "project" and "scripted" need no files beside
-    the repository."""
+    shipped in models/experts/: lunar_lander.npz, drone_reacher.npz), "scripted" (a
+    hand-written controller, lunar only) or "file" (the model named by `model`).
+    "project" and "scripted" need no files beside the repository. The pilots are built
+    by rsajax.pilot_factory, as `python -m rsajax.evaluate` builds them."""
+    model: str = ""
+    """Source "file" only: the expert's model file or folder (a release .pt, a converted
+    .npz or a project expert .npz from `python -m rsajax.experts`; a folder: its newest
+    model, or its ckpts/'s), or for the imitation kind a folder of BC models (release
+    layout bc*/ckpts/*.pt, or *.npz files); what `rsajax.evaluate --pilot-model` takes."""
     release_dir: str = "../shared/rsa_release"
     """Folder of the paper's release; relative paths are tried from the working
     directory, then from the repository root."""
@@ -286,6 +292,7 @@ SWEEPABLE_KEYS = (
     "pilot.kind",
     "pilot.source",
     "pilot.release_dir",
+    "pilot.model",
     "pilot.p_repeat",
     "pilot.p_noise",
     "pilot.p_switch",
@@ -514,7 +521,7 @@ def save(config: TrainConfig, path: str | Path) -> None:
 # ----------------------------------------------------------------------------- validation
 
 PILOT_KINDS = ("expert", "laggy", "noisy", "imitation", "zero")
-PILOT_SOURCES = ("release", "project", "scripted")
+PILOT_SOURCES = ("release", "project", "scripted", "file")
 LAGRANGE_METHODS = ("lagrangian", "pid", "fixed")
 TIME_LIMITS = ("bootstrap", "terminal")
 LOSS_FORMS = ("scaled", "separate")
@@ -592,6 +599,12 @@ def validate(config: TrainConfig) -> None:
         p.source in PILOT_SOURCES,
         "pilot.source",
         f"must be one of {PILOT_SOURCES}, got {p.source!r}",
+    )
+    _require(
+        (p.source == "file") == bool(p.model),
+        "pilot.model",
+        "names the model of pilot.source file (and only of it); "
+        f"got source {p.source!r}, model {p.model!r}",
     )
     _require(
         not p.shared_draws or p.kind in ("laggy", "noisy", "imitation"),

@@ -36,7 +36,7 @@ import optax
 from flax import struct
 
 from rsajax import copilot as cp
-from rsajax import losses, pilots, sharding
+from rsajax import losses, pilot_factory, pilots, sharding
 from rsajax.config import LogConfig, TrainConfig, derived
 from rsajax.envs import core
 from rsajax.envs import make as make_world
@@ -56,8 +56,6 @@ __all__ = [
     "Trainer",
     "make_trainer",
     "make_train",
-    "make_pilot",
-    "project_expert",
     "make_config_world",
     "fuel_term",
     "METRIC_NAMES",
@@ -179,100 +177,6 @@ class Trainer(NamedTuple):
     rollout: Any = None
 
 
-# ----------------------------------------------------------------------------- pilots
-
-
-def _stateless_init(key, n_envs):
-    return jnp.zeros((n_envs,), jnp.float32)
-
-
-def _zero_pilot(action_size: int) -> pilots.Pilot:
-    """A pilot that never acts: the copilot alone flies (a test and ablation pilot)."""
-
-    def act(params, state, obs, key):
-        return jnp.zeros((obs.shape[0], action_size), jnp.float32), state
-
-    return pilots.Pilot((), _stateless_init, act, "zero", action_size)
-
-
-def _affine_expert(world_params) -> pilots.Pilot:
-    """The affine world's scripted controller (envs.affine.expert_action)."""
-    from rsajax.envs.affine import ACTION_SIZE, expert_action
-
-    def act(params, state, obs, key):
-        return expert_action(obs, params).astype(jnp.float32), state
-
-    return pilots.Pilot(world_params, _stateless_init, act, "affine_expert", ACTION_SIZE)
-
-
-def scripted_lunar_expert() -> pilots.Pilot:
-    """A hand-written lunar pilot that needs no model files (the `scripted` source).
-
-    A cascade of proportional-derivative loops on the raw observation: the horizontal
-    offset to the pad (obs[0] - obs[8]) and velocity set a desired tilt, the tilt error
-    drives the side engine; the height sets a desired sink rate, the sink-rate error
-    drives the main engine; with a leg on the ground it cuts the engines. Flown in
-    gymnasium's LunarLanderContinuous-v3 (pad at x = 0) it landed 20 of 20 episodes
-    (mean return 259); it is a stand-in expert for the laggy/noisy surrogates on a
-    machine without the paper's release, not a replica of the paper's TD3 expert.
-    """
-
-    def act(params, state, obs, key):
-        dx = obs[:, 0] - obs[:, 8]
-        height, vx, vy = obs[:, 1], obs[:, 2], obs[:, 3]
-        angle, spin = obs[:, 4], obs[:, 5]
-        legs = jnp.maximum(obs[:, 6], obs[:, 7])
-        # leaning left (angle > 0) pushes left: lean toward the pad, against the drift
-        tilt_target = jnp.clip(0.3 * dx + 1.0 * vx, -0.4, 0.4)
-        side = -jnp.clip(10.0 * (tilt_target - angle) - 10.0 * spin, -1.0, 1.0)
-        sink_target = -jnp.clip(0.05 + 0.5 * height, 0.05, 0.5) + 0.8 * jnp.abs(dx)
-        main = jnp.clip(10.0 * (sink_target - vy) - 0.5, -1.0, 1.0)
-        touching = legs > 0.5
-        main = jnp.where(touching, -1.0, main)
-        side = jnp.where(touching, 0.0, side)
-        return jnp.stack([main, side], axis=-1).astype(jnp.float32), state
-
-    return pilots.Pilot((), _stateless_init, act, "scripted_lunar", 2)
-
-
-PROJECT_EXPERTS = {"lunar": "lunar_lander.npz", "drone": "drone_reacher.npz"}
-
-
-def project_expert(family: str) -> pilots.Pilot:
-    """This project's own expert of a world family (`pilot.source: project`): the Brax PPO
-    expert shipped as models/experts/<world>.npz (docs/pilots.md), deterministic."""
-    from pathlib import Path
-
-    from rsajax import experts
-    from rsajax.config import ConfigError
-
-    name = PROJECT_EXPERTS.get(family)
-    path = Path(__file__).resolve().parents[1] / "models" / "experts" / str(name)
-    if name is None or not path.is_file():
-        raise ConfigError(f"pilot.source: no project expert for {family} worlds ({path})")
-    try:
-        return experts.load_expert(path, world=family)
-    except experts.ExpertError as error:
-        raise ConfigError(f"pilot.source: {error}") from error
-
-
-def _resolve_release(release_dir: str):
-    from pathlib import Path
-
-    from rsajax.config import ConfigError
-
-    candidates = [Path(release_dir)]
-    if not Path(release_dir).is_absolute():
-        candidates.append(Path(__file__).resolve().parents[1] / release_dir)
-    for c in candidates:
-        if c.is_dir():
-            return c
-    raise ConfigError(
-        f"pilot.release_dir: {release_dir!r} not found (tried {', '.join(map(str, candidates))});"
-        " set pilot.source=scripted to train without the paper's release"
-    )
-
-
 def make_config_world(env_cfg) -> tuple:
     """(world, params) of an `EnvConfig`: the registered world with the config's
     settings of its params applied (env.solver_unroll), as the trainer steps it."""
@@ -281,53 +185,6 @@ def make_config_world(env_cfg) -> tuple:
         k = env_cfg.solver_unroll
         world_params = world_params.replace(sweep_unroll=k, position_unroll=k)
     return world, world_params
-
-
-def make_pilot(config: TrainConfig, world, world_params):
-    """Build the configured pilot (rsajax.pilots for expert-based surrogates)."""
-    from rsajax.config import ConfigError
-
-    pc = config.pilot
-    family = cp.world_family(config.env.name)
-    if pc.kind == "zero":
-        return _zero_pilot(world.action_size)
-    if family == "affine":
-        base = _affine_expert(world_params)
-        if pc.kind == "expert":
-            return base
-    if family != "affine":
-        if pc.kind == "imitation":
-            if pc.source != "release":
-                raise ConfigError("pilot.kind: imitation needs pilot.source=release (BC models)")
-            folder = _resolve_release(pc.release_dir) / f"behavioral_cloning_agents_{family}"
-            try:
-                stack = pilots.release_bc_stack(folder, names=pc.bc_models or None)
-            except ValueError as error:
-                raise ConfigError(f"pilot.bc_models: {error}") from error
-            return pilots.imitation(stack, p_switch=pc.p_switch, shared=pc.shared_draws)
-        if pc.source == "release":
-            root = _resolve_release(pc.release_dir)
-            agent = "lunar_lander_agent" if family == "lunar" else "drone_reacher_agent"
-            ckpts = sorted((root / agent / "ckpts").glob("*.pt"))
-            if not ckpts:
-                raise ConfigError(f"pilot.release_dir: no checkpoint in {root / agent / 'ckpts'}")
-            loader = (
-                pilots.release_lunar_expert if family == "lunar" else pilots.release_drone_expert
-            )
-            base = loader(ckpts[-1])
-        elif pc.source == "project":
-            base = project_expert(family)
-        else:
-            if family != "lunar":
-                raise ConfigError(f"pilot.source: no scripted {family} pilot exists")
-            base = scripted_lunar_expert()
-    if pc.kind == "expert":
-        return base
-    if pc.kind == "laggy":
-        return pilots.laggy(base, p_repeat=pc.p_repeat, shared=pc.shared_draws)
-    if pc.kind == "noisy":
-        return pilots.noisy(base, p_noise=pc.p_noise, shared=pc.shared_draws)
-    raise ConfigError(f"pilot.kind: {pc.kind!r} is not available for world {config.env.name!r}")
 
 
 def fuel_term(applied_action: jax.Array, pilot_action: jax.Array) -> jax.Array:
@@ -386,7 +243,7 @@ def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> 
     world, world_params = make_config_world(env_cfg)
     family = cp.world_family(env_cfg.name)
     if pilot is None:
-        pilot = make_pilot(config, world, world_params)
+        pilot = pilot_factory.pilot_from_config(config, world_params)
     obs_size, act_size = world.observation_size, world.action_size
     mesh = env_mesh(config)  # None on one device: no sharding constraints at all
     optimiser = _adam(ppo.adam_eps, ppo.max_grad_norm)

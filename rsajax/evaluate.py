@@ -538,12 +538,7 @@ class CopilotUnion:
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_RELEASE = REPO_ROOT.parent / "shared" / "rsa_release"
 PILOT_KINDS = ("expert", "laggy", "noisy", "imitation", "zero")
-# The release's folder names per world family.
-_RELEASE_EXPERT = {"lunar": "lunar_lander_agent", "drone": "drone_reacher_agent"}
-_RELEASE_BC = {
-    "lunar": "behavioral_cloning_agents_lunar",
-    "drone": "behavioral_cloning_agents_drone",
-}
+# The release's folder of the copilots per world family (the pilots': rsajax.pilot_factory).
 _RELEASE_COPILOT = {"lunar": "pretrained_lunar", "drone": "pretrained_drone"}
 
 
@@ -557,16 +552,12 @@ def world_family(world_name: str) -> str:
 
 def _model_file(path: Path, what: str) -> Path:
     """A model file, or the newest `.pt`/`.npz` of a folder (or of its `ckpts/`)."""
-    path = Path(path)
-    if not path.exists():
-        raise EvaluationError(f"{what}: {path} does not exist")
-    if path.is_file():
-        return path
-    for folder in (path / "ckpts", path):
-        files = sorted(p for p in folder.glob("*") if p.suffix in (".pt", ".npz") and p.is_file())
-        if files:
-            return files[-1]
-    raise EvaluationError(f"{what}: {path} holds no .pt or .npz model file (nor does ckpts/)")
+    from rsajax import pilot_factory
+
+    try:
+        return pilot_factory.model_file(path)
+    except pilot_factory.PilotSourceError as error:
+        raise EvaluationError(f"{what}: {error}") from error
 
 
 def bc_model_files(
@@ -574,30 +565,22 @@ def bc_model_files(
 ) -> dict[str, Path]:
     """name -> file of every BC model in `folder` (subfolders like bc0/ckpts/*.pt of the
     release, or model files directly), filtered by `include` / `exclude` names."""
-    from rsajax import pilots
+    from rsajax import pilot_factory
 
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise EvaluationError(f"BC models: {folder} is not a folder")
     try:
-        found = pilots.bc_model_files(folder)
-    except FileNotFoundError as error:
-        raise EvaluationError(f"BC models: {error}") from error
-    names = list(found)
-    for label, chosen in (("include", include), ("exclude", exclude)):
-        unknown = sorted(set(chosen or ()) - set(names))
-        if unknown:
-            raise EvaluationError(
-                f"--pilot-models-{label}: {', '.join(unknown)} not in {folder} "
-                f"(has {', '.join(names)})"
-            )
-    if include:
-        found = {k: v for k, v in found.items() if k in set(include)}
-    if exclude:
-        found = {k: v for k, v in found.items() if k not in set(exclude)}
-    if not found:
-        raise EvaluationError(f"BC models: include/exclude leave no model of {folder}")
-    return found
+        return pilot_factory.select_bc_files(folder, include or (), exclude or ())
+    except pilot_factory.PilotSourceError as error:
+        raise _pilot_error(error) from error
+
+
+def _pilot_error(error) -> EvaluationError:
+    """A pilot_factory.PilotSourceError as the evaluator's error, naming its flag."""
+    flag = _PILOT_FLAGS.get(error.field)
+    return EvaluationError(f"{flag}: {error}" if flag else str(error))
+
+
+# the evaluator's flag of each PilotSpec field, for its messages
+_PILOT_FLAGS = {"bc_include": "--pilot-models-include", "bc_exclude": "--pilot-models-exclude"}
 
 
 def _load_error(path: Path, error: Exception) -> EvaluationError:
@@ -619,60 +602,38 @@ def load_pilot(
     p_noise: float = 0.5,
     p_switch: float = 0.001,
 ) -> Any:
-    """Build a pilot of `kind` for `world_name` from a model file or folder.
+    """Build a pilot of `kind` for `world_name` from a model file or folder
+    (rsajax.pilot_factory, as training builds its pilots).
 
     expert / laggy / noisy: `model` is the expert's file (the release's TD3 lunar or PPO
-    drone expert, or a converted .npz), default the release's. imitation: `model` is a
-    folder of BC models (default the release's), optionally a subset (include/exclude).
-    Raises EvaluationError naming the file for missing/malformed models.
+    drone expert, a converted .npz, or a project expert), default the release's.
+    imitation: `model` is a folder of BC models (default the release's), optionally a
+    subset (include/exclude). Raises EvaluationError naming the file for
+    missing/malformed models.
     """
-    if kind not in PILOT_KINDS:
-        raise EvaluationError(
-            f"unknown pilot kind {kind!r}; choose one of {', '.join(PILOT_KINDS)}"
-        )
-    from rsajax.interop.rsa import CheckpointError
+    from rsajax import pilot_factory
 
-    family = world_family(world_name)
-    release_dir = Path(release_dir)
-    import rsajax.pilots as pilots
-
-    if kind == "zero":
-        return _zero_pilot(_action_size(world_name))
-    if family not in _RELEASE_EXPERT:
-        raise EvaluationError(f"world {world_name!r} has no released pilots; use --pilot zero")
-    if kind == "imitation":
-        folder = Path(model) if model is not None else release_dir / _RELEASE_BC[family]
-        files = bc_model_files(folder, include, exclude)
-        from rsajax.interop.rsa import load_bc_pilot
-
-        stack = []
-        for path in files.values():
-            try:
-                stack.append(load_bc_pilot(path, world=family))
-            except (CheckpointError, OSError) as error:
-                raise _load_error(path, error) from error
-        try:
-            pilot = pilots.imitation(pilots.stack_params(stack), p_switch=p_switch, world=family)
-        except ValueError as error:
-            raise EvaluationError(f"BC models of {folder}: {error}") from error
-        return _named(pilot, f"imitation[{','.join(files)}]", str(folder))
-    path = _model_file(
-        Path(model) if model is not None else release_dir / _RELEASE_EXPERT[family], "expert"
+    spec = pilot_factory.PilotSpec(
+        world=world_name,
+        kind=kind,
+        source="release" if model is None else "file",
+        model="" if model is None else str(model),
+        release_dir=str(release_dir),
+        bc_include=tuple(include or ()),
+        bc_exclude=tuple(exclude or ()),
+        p_repeat=p_repeat,
+        p_noise=p_noise,
+        p_switch=p_switch,
     )
-    from rsajax import experts
-
-    loader = pilots.release_lunar_expert if family == "lunar" else pilots.release_drone_expert
-    if experts.is_expert_file(path):  # this project's own expert (python -m rsajax.experts)
-        loader = partial(experts.load_expert, world=family)
     try:
-        base = loader(path)
-    except (CheckpointError, experts.ExpertError, OSError) as error:
-        raise _load_error(path, error) from error
-    if kind == "laggy":
-        base = pilots.laggy(base, p_repeat=p_repeat)
-    elif kind == "noisy":
-        base = pilots.noisy(base, p_noise=p_noise)
-    return _named(base, kind, str(path))
+        pilot = pilot_factory.build_pilot(spec)
+        if kind == "imitation":
+            name = f"imitation[{','.join(pilot_factory.bc_files(spec))}]"
+        else:
+            name = kind
+    except pilot_factory.PilotSourceError as error:
+        raise _pilot_error(error) from error
+    return _named(pilot, name, pilot.source)
 
 
 class SourcedPilot(NamedTuple):
@@ -685,28 +646,9 @@ class SourcedPilot(NamedTuple):
     source: str = ""
 
 
-def _zero_pilot(action_size: int) -> SourcedPilot:
-    """A pilot that never acts (action 0): the do-nothing control."""
-
-    def init(key, n_envs):
-        return jnp.zeros((n_envs,), jnp.float32)
-
-    def act(params, pilot_state, obs, key):
-        return jnp.zeros((obs.shape[0], action_size), jnp.float32), pilot_state
-
-    return SourcedPilot(params=(), init=init, act=act, name="zero")
-
-
 def _named(pilot: Any, name: str, source: str) -> SourcedPilot:
     """Remember where a pilot came from, for error messages."""
     return SourcedPilot(pilot.params, pilot.init, pilot.act, name, source)
-
-
-def _action_size(world_name: str) -> int:
-    from rsajax.envs import make
-
-    world, _ = make(world_name)
-    return int(world.action_size)
 
 
 def load_copilot_source(

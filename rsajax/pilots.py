@@ -73,6 +73,7 @@ class Pilot(NamedTuple):
     # reset(params, state, done [n] bool, key) -> state: what an episode's end does to
     # the pilot state; None: the finished envs are re-initialised (`reset_done`)
     reset: Callable[[Any, Any, jax.Array, jax.Array], Any] | None = None
+    source: str = ""  # the model file or folder it was loaded from, for messages
 
 
 # (observation size, action size, number of leading observation values the pilots read)

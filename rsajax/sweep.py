@@ -75,7 +75,7 @@ class SweepTrainer:
         import jax
         import jax.numpy as jnp
 
-        from rsajax import crppo, pilots
+        from rsajax import crppo, pilot_factory, pilots
 
         self.names = [name for name, _ in runs]
         self.configs = [config for _, config in runs]
@@ -89,7 +89,7 @@ class SweepTrainer:
             section = config_lib.to_dict(config.pilot)
             if section not in sections:
                 sections.append(section)
-                built.append(crppo.make_pilot(config, world, world_params))
+                built.append(pilot_factory.pilot_from_config(config, world_params))
             self.pilot_index.append(sections.index(section))
         pilot = pilots.union(built) if len(built) > 1 else built[0]
         self.trainer = crppo.make_trainer(first, pilot=pilot, axis_name=RUNS_AXIS)

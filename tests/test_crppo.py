@@ -7,11 +7,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from rsajax.envs import core
 
 from rsajax import config as C
 from rsajax import copilot as cp
-from rsajax import crppo
-from rsajax.envs import core
+from rsajax import crppo, pilot_factory
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from tiny_affine import TINY_AFFINE  # noqa: E402
@@ -302,7 +302,7 @@ def test_reset_pool_trains_and_draws_fresh_episodes():
 def test_scripted_lunar_expert_lands_in_gymnasium():
     """The repo-only expert flies gymnasium's Box2D lander (an independent simulator)."""
     gym = pytest.importorskip("gymnasium")
-    pilot = crppo.scripted_lunar_expert()
+    pilot = pilot_factory.scripted_lunar_expert()
     act = jax.jit(lambda obs: pilot.act(pilot.params, None, obs, jax.random.PRNGKey(0))[0])
     env = gym.make("LunarLanderContinuous-v3")
     landed = 0

@@ -7,11 +7,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from rsajax.envs import make
 
 from rsajax import copilot as cp
-from rsajax import crppo, pilots
 from rsajax import evaluate as ev
-from rsajax.envs import make
+from rsajax import pilot_factory, pilots
 
 
 def _constant_residual_copilot(key, residual, full_obs):
@@ -28,7 +28,7 @@ def _constant_residual_copilot(key, residual, full_obs):
 @pytest.fixture(scope="module")
 def setup():
     world, params = make("affine")
-    base = crppo._affine_expert(params)
+    base = pilot_factory.affine_expert(params)
     flyers = [base, pilots.noisy(base, p_noise=0.5)]
     keys = jax.random.split(jax.random.PRNGKey(3), 3)
     copilots = [
