@@ -22,12 +22,27 @@ Schedules are functions of the env steps taken before the update:
 - both learning rates are multiplied by lr_decay_factor every lr_decay_every env steps.
 
 With `n_devices` other than 1 the envs are split over several devices and the gradients
-all-reduced (the "devices" section below; docs/training.md, "Several devices and hosts").
+all-reduced (rsajax.sharding; docs/training.md, "Several devices and hosts").
+
+The update reads top-down as module-level functions over a static `TrainSpec` (the
+world, the pilot, the optimisers, the sizes; `make_spec`), each pure and jittable:
+
+    update(spec, ts)
+      rollout(spec, ts, warmup)                 _rollout_step per step (scan)
+      training_batch(spec, traj, v, hyper)      GAE advantages and targets, flattened
+      optimise(spec, ts, data, ...)             epochs -> minibatches (scan of scans):
+        copilot_loss, lagrange_step               the copilot's and the multiplier's step
+        pid_step                                  lagrange.method "pid", after the epochs
+    run_updates(spec, ts, n)                    updates scanned
+
+`make_trainer` binds a spec to them (and jits `init_state` and `run_updates`). The
+pilots come from rsajax.pilot_factory, the auto-resets from rsajax.envs.core.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -175,6 +190,7 @@ class Trainer(NamedTuple):
     world_params: Any
     pilot: Any
     rollout: Any = None
+    spec: Any = None  # the TrainSpec the functions are bound to
 
 
 def make_config_world(env_cfg) -> tuple:
@@ -198,12 +214,66 @@ def fuel_term(applied_action: jax.Array, pilot_action: jax.Array) -> jax.Array:
     return jnp.minimum(0.0, 0.3 * (m_app - m_pil) + 0.03 * (s_app - s_pil))
 
 
-# ----------------------------------------------------------------------------- trainer
+# ----------------------------------------------------------------------------- the spec
 
 
 def _adam(eps: float, max_grad_norm: float | None = None):
     parts = [] if max_grad_norm is None else [optax.clip_by_global_norm(max_grad_norm)]
     return optax.chain(*parts, optax.scale_by_adam(eps=eps))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TrainSpec:
+    """The static parts of one trainer: what the functions below close over and never
+    change (the world, the pilot, the optimisers, the sizes). Built once by `make_spec`;
+    the pilot's and the world's params are constants of the compiled program."""
+
+    config: TrainConfig
+    world: Any
+    world_params: Any
+    pilot: pilots.Pilot
+    family: str  # the copilot's layout ("lunar", "drone", "affine")
+    optimiser: optax.GradientTransformation  # the copilot's (policy, value) Adam
+    lambda_optimiser: optax.GradientTransformation  # the multiplier's Adam
+    mesh: Any  # jax.sharding.Mesh over the envs, None on one device
+    axis_name: str | None  # the outer vmap of a sweep (rsajax.sweep), None alone
+    n_envs: int
+    n_steps: int  # ppo.rollout_steps
+    batch: int  # n_envs * n_steps transitions per update
+    mb_size: int  # ppo.minibatch_size
+    n_mb: int  # minibatches per epoch
+
+    @property
+    def ppo(self):
+        return self.config.ppo
+
+    @property
+    def lag(self):
+        return self.config.lagrange
+
+
+def make_spec(config: TrainConfig, pilot=None, axis_name: str | None = None) -> TrainSpec:
+    """The `TrainSpec` of a config (its pilot built by rsajax.pilot_factory unless given)."""
+    d = derived(config)
+    world, world_params = make_config_world(config.env)
+    if pilot is None:
+        pilot = pilot_factory.pilot_from_config(config, world_params)
+    return TrainSpec(
+        config=config,
+        world=world,
+        world_params=world_params,
+        pilot=pilot,
+        family=cp.world_family(config.env.name),
+        optimiser=_adam(config.ppo.adam_eps, config.ppo.max_grad_norm),
+        lambda_optimiser=_adam(config.ppo.adam_eps),
+        mesh=env_mesh(config),  # None on one device: no sharding constraints at all
+        axis_name=axis_name,
+        n_envs=config.env.n_envs,
+        n_steps=config.ppo.rollout_steps,
+        batch=d.batch_size,
+        mb_size=config.ppo.minibatch_size,
+        n_mb=d.n_minibatches,
+    )
 
 
 # TrainState fields whose leaves lead with the env axis [n_envs, ...] (split over devices)
@@ -215,6 +285,479 @@ def _place_train_state(mesh, ts: TrainState) -> TrainState:
     """Env-batched fields split over the devices, the rest replicated (rsajax.sharding)."""
     return sharding.place(mesh, ts, _ENV_BATCHED_FIELDS)
 
+
+def flying_pilot(spec: TrainSpec, hyper: Hyper):
+    """The params of the pilot that flies: a sweep's union pilot flies the member its
+    state names; a single pilot as it is."""
+    return pilots.select_member(spec.pilot, hyper.pilot_index)
+
+
+def lr_factor(spec: TrainSpec, env_steps: jax.Array) -> jax.Array:
+    """[] float32 multiplier of both learning rates after `env_steps` env steps."""
+    n_decays = (env_steps // spec.ppo.lr_decay_every).astype(jnp.float32)
+    return jnp.power(jnp.float32(spec.ppo.lr_decay_factor), n_decays)
+
+
+def current_lambda(spec: TrainSpec, ts: TrainState) -> jax.Array:
+    """[] float32 the multiplier the losses use now."""
+    if spec.lag.method in ("lagrangian", "pid"):  # pid stores lambda's parameter too
+        return losses.lagrange_multiplier(ts.lambda_param)
+    return ts.hyper.lambda_init
+
+
+# ----------------------------------------------------------------------------- init
+
+
+def init_state(spec: TrainSpec, key: jax.Array, hyper: Hyper | None = None) -> TrainState:
+    """A fresh train state; `hyper` (default: the config's) as rsajax.sweep gives it."""
+    world, world_params, pilot, n_envs = spec.world, spec.world_params, spec.pilot, spec.n_envs
+    hyper = hyper_from_config(spec.config) if hyper is None else hyper
+    key, k_cop, k_env, k_pilot_init, k_pilot_act = jax.random.split(key, 5)
+    # always the full layout, gated: runs that do and do not see the goal share a
+    # shape (a sweep vmaps them together); export drops a closed gate's goal rows
+    copilot = cp.init_copilot(
+        k_cop, spec.family, world.observation_size, world.action_size, tuple(spec.ppo.hidden),
+        True, hyper.goal_visible,
+    )  # fmt: skip
+    env_state = make_reset_pool(world, world_params, k_env, n_envs)
+    if spec.config.env.stagger_start:
+        key, k_stagger = jax.random.split(key)
+        elapsed = jax.random.randint(k_stagger, (n_envs,), 0, core.time_limit(world_params))
+        env_state = jax.vmap(core.with_elapsed_steps)(env_state, elapsed)
+    # autoreset_step adds the finished episode's last obs; give the carry that leaf too
+    env_state = env_state.replace(info={**env_state.info, "final_obs": env_state.obs})
+    pilot_state = pilot.init(k_pilot_init, n_envs)
+    pilot_action, pilot_state = pilot.act(
+        flying_pilot(spec, hyper), pilot_state, env_state.obs, k_pilot_act
+    )
+    lambda_param = losses.lagrange_param_init(hyper.lambda_init)
+    zeros = jnp.zeros((n_envs,), jnp.float32)
+    pid_ki = spec.lag.pid_ki if spec.lag.pid_ki > 0 else 1.0
+    ts = TrainState(
+        copilot=copilot,
+        opt_state=spec.optimiser.init({"policy": copilot.policy, "value": copilot.value}),
+        lambda_param=lambda_param,
+        lambda_opt_state=spec.lambda_optimiser.init(lambda_param),
+        pid=losses.pid_init(hyper.lambda_init, pid_ki),
+        env_state=env_state,
+        pilot_state=pilot_state,
+        pilot_action=pilot_action.astype(jnp.float32),
+        episode_return=zeros,
+        episode_cost_return=zeros,
+        key=key,
+        update=jnp.zeros((), jnp.int32),
+        env_steps=jnp.zeros((), jnp.int32),
+        hyper=hyper,
+    )
+    return _place_train_state(spec.mesh, ts)
+
+
+# ----------------------------------------------------------------------------- rollout
+
+
+class _Flight(NamedTuple):
+    """What one rollout's steps share (traced values, fixed over the rollout)."""
+
+    copilot: cp.CopilotParams
+    pilot_params: Any  # the flying pilot's params
+    pool: Any  # fresh env states [P, ...] (env.reset_pool), or None
+    warmup: jax.Array  # [] bool: the residual is exactly 0
+    bootstrap: jax.Array  # [] float32, 1: bootstrap the value through a time-limit end
+
+
+def _rollout_step(spec: TrainSpec, flight: _Flight, carry, key):
+    """One step of every env: the pilot's action (computed the step before) plus the
+    copilot's residual, clipped, stepped with auto-reset; the pilot then acts on the new
+    observation. carry = ((env_state, pilot_state, pilot_action [n, act], episode_return
+    [n], episode_cost_return [n]), pool entries used []); returns (carry, Transition)."""
+    (env_state, pilot_state, pilot_action, ep_ret, ep_cost), pool_used = carry
+    pilot, copilot, axis_name = spec.pilot, flight.copilot, spec.axis_name
+    k_res, k_pilot, k_reset, k_trunc = jax.random.split(key, 4)
+    obs = env_state.obs
+    mean, log_std = cp.policy_dist(copilot, obs, pilot_action)
+    drawn = gaussian_sample(k_res, mean, log_std)
+    # warm-up: the mean (0 for the zero head), and exactly 0 whatever the params
+    raw = jnp.where(flight.warmup, jnp.zeros_like(mean), drawn)
+    log_prob = gaussian_log_prob(raw, mean, log_std)
+    value = cp.value(copilot, obs, pilot_action)
+    residual = jnp.clip(raw, -cp.RESIDUAL_LIMIT, cp.RESIDUAL_LIMIT)
+    applied = cp.apply_residual(pilot_action, residual)
+    if spec.config.env.reset_pool:
+        stepped, pool_used = pooled_autoreset_step(
+            spec.world, env_state, applied, spec.world_params, flight.pool, pool_used, axis_name
+        )
+    else:
+        stepped = batched_autoreset_step(
+            spec.world, env_state, applied, spec.world_params, axis_name
+        )
+    env_reward = stepped.reward
+    reward = env_reward
+    if spec.config.env.fuel_term:
+        reward = reward + fuel_term(applied, pilot_action)
+    info = stepped.info
+    terminated, truncated = info["terminated"], info["truncated"]
+    done = stepped.done
+
+    def truncation_values(_):
+        # bootstrap value of the finished episode's last obs, with the pilot's
+        # action there (its state before the reset); the new state is discarded
+        final_obs = info["final_obs"]
+        final_action, _ = pilot.act(flight.pilot_params, pilot_state, final_obs, k_trunc)
+        return cp.value(copilot, final_obs, final_action) * truncated
+
+    # ppo.time_limit "terminal" (bootstrap 0): a time-limit end is treated as a
+    # crash is, nothing follows it (the original code's targets)
+    bootstrap = flight.bootstrap
+    trunc_value = (
+        jax.lax.cond(
+            any_across(jnp.any(truncated * bootstrap > 0.5), axis_name),
+            truncation_values,
+            lambda _: jnp.zeros_like(value),
+            None,
+        )
+        * bootstrap
+    )
+    pilot_state = pilots.reset_done(pilot, pilot_state, done, k_reset, flight.pilot_params)
+    next_action, pilot_state = pilot.act(flight.pilot_params, pilot_state, stepped.obs, k_pilot)
+    ep_ret = ep_ret + env_reward
+    ep_cost = ep_cost + reward
+    transition = Transition(
+        obs=obs,
+        pilot_action=pilot_action,
+        raw_residual=raw,
+        log_prob=log_prob,
+        value=value,
+        reward=reward,
+        env_reward=env_reward,
+        terminated=terminated,
+        truncated=truncated,
+        truncation_value=trunc_value,
+        ended_return=ep_ret * done,
+        ended_cost_return=ep_cost * done,
+        success=info["success"] * done,
+        crash=info["crash"] * done,
+        residual_norm=losses.safe_norm(residual),
+    )
+    carry = (
+        stepped,
+        pilot_state,
+        next_action.astype(jnp.float32),
+        ep_ret * (1.0 - done),
+        ep_cost * (1.0 - done),
+    )
+    # each device keeps stepping its own envs (and records their transitions)
+    over_envs = sharding.over_envs
+    return (over_envs(spec.mesh, carry), pool_used), over_envs(spec.mesh, transition)
+
+
+def rollout(spec: TrainSpec, ts: TrainState, warmup: jax.Array):
+    """One update's collection: `n_steps` steps of every env.
+
+    Returns (train state after it, Transition with leaves [n_steps, n_envs, ...],
+    last_value [n_envs] V of the final observations)."""
+    copilot = ts.copilot
+    if spec.config.env.reset_pool:
+        key, k_roll, k_pool = jax.random.split(ts.key, 3)
+        pool = make_reset_pool(spec.world, spec.world_params, k_pool, spec.config.env.reset_pool)
+    else:
+        key, k_roll = jax.random.split(ts.key)
+        pool = None
+    flight = _Flight(
+        copilot=copilot,
+        pilot_params=flying_pilot(spec, ts.hyper),
+        pool=pool,
+        warmup=warmup,
+        bootstrap=ts.hyper.bootstrap_time_limit,
+    )
+    carry = (ts.env_state, ts.pilot_state, ts.pilot_action, ts.episode_return,
+             ts.episode_cost_return)  # fmt: skip
+    carry, traj = jax.lax.scan(
+        functools.partial(_rollout_step, spec, flight),
+        (carry, jnp.zeros((), jnp.int32)),
+        jax.random.split(k_roll, spec.n_steps),
+    )
+    (env_state, pilot_state, pilot_action, ep_ret, ep_cost), _ = carry
+    last_value = cp.value(copilot, env_state.obs, pilot_action)
+    ts = ts.replace(
+        env_state=env_state,
+        pilot_state=pilot_state,
+        pilot_action=pilot_action,
+        episode_return=ep_ret,
+        episode_cost_return=ep_cost,
+        key=key,
+    )
+    return ts, traj, last_value
+
+
+# ----------------------------------------------------------------------------- advantages
+
+
+def training_batch(spec: TrainSpec, traj: Transition, last_value: jax.Array, hyper: Hyper):
+    """The rollout as PPO's data: GAE advantages and value targets (normalised when
+    ppo.normalize_advantages), every field flattened to [batch, ...] (step-major)."""
+    ppo = spec.ppo
+    advantages, targets = losses.gae(
+        traj.reward,
+        traj.value,
+        traj.terminated,
+        traj.truncated,
+        traj.truncation_value,
+        last_value,
+        hyper.gamma,
+        ppo.gae_lambda,
+    )
+    if ppo.normalize_advantages:
+        advantages = losses.normalize_advantages(advantages)
+    flat = lambda x: x.reshape((spec.batch,) + x.shape[2:])  # noqa: E731
+    return {
+        "obs": flat(traj.obs),
+        "pilot_action": flat(traj.pilot_action),
+        "raw_residual": flat(traj.raw_residual),
+        "log_prob": flat(traj.log_prob),
+        "value": flat(traj.value),
+        "advantage": flat(advantages),
+        "target": flat(targets),
+        "reward": flat(traj.reward),
+        "done": flat(jnp.maximum(traj.terminated, traj.truncated)),
+    }
+
+
+# ----------------------------------------------------------------------------- losses
+
+
+def copilot_loss(spec: TrainSpec, nets, mb: dict, lam, hyper: Hyper, goal_gate, key):
+    """The constrained PPO loss of one minibatch (`mb`: `training_batch` fields [mb, ...])
+    for the copilot's nets {"policy", "value"} at multiplier `lam`: (total, aux dict)."""
+    ppo = spec.ppo
+    copilot = cp.CopilotParams(
+        policy=nets["policy"],
+        value=nets["value"],
+        family=spec.family,
+        full_obs=True,
+        action_size=spec.world.action_size,
+        hidden=tuple(ppo.hidden),
+        goal_gate=goal_gate,
+    )
+    mean, log_std = cp.policy_dist(copilot, mb["obs"], mb["pilot_action"])
+    log_prob = gaussian_log_prob(mb["raw_residual"], mean, log_std)
+    surrogate, clip_fraction = losses.ppo_surrogate_loss(
+        log_prob, mb["log_prob"], mb["advantage"], ppo.clip
+    )
+    values = cp.value(copilot, mb["obs"], mb["pilot_action"])
+    if ppo.clip_value_loss:
+        value_loss = losses.clipped_value_loss(values, mb["value"], mb["target"], ppo.clip)
+    else:
+        value_loss = losses.value_loss(values, mb["target"])
+    entropy = jnp.mean(gaussian_entropy(log_std))
+    penalty = losses.residual_penalty(gaussian_sample(key, mean, log_std), ppo.huber_delta)
+    total = losses.constrained_loss(
+        penalty,
+        surrogate,
+        value_loss,
+        entropy,
+        lam,
+        ppo.vf_coef,
+        hyper.ent_coef,
+        hyper.separate_loss > 0.5,
+    )
+    approx_kl = jnp.mean((jnp.exp(log_prob - mb["log_prob"]) - 1.0) - (log_prob - mb["log_prob"]))
+    aux = dict(
+        surrogate_loss=surrogate,
+        value_loss=value_loss,
+        entropy=entropy,
+        penalty=penalty,
+        approx_kl=approx_kl,
+        clip_fraction=clip_fraction,
+    )
+    return total, aux
+
+
+_copilot_grad = jax.value_and_grad(copilot_loss, argnums=1, has_aux=True)
+_lambda_grad = jax.value_and_grad(losses.lagrange_loss)
+
+
+# ----------------------------------------------------------------------------- update
+
+
+class _Step(NamedTuple):
+    """What every minibatch step of one update shares (traced values)."""
+
+    hyper: Hyper
+    goal_gate: jax.Array
+    warmup: jax.Array  # [] bool: the policy does not train
+    lambda_frozen: jax.Array  # [] bool: the multiplier does not move
+    lr: jax.Array  # [] the copilot's learning rate now
+    lambda_lr: jax.Array  # [] the multiplier's
+
+
+def lagrange_step(spec: TrainSpec, step: _Step, lambda_param, lambda_opt_state, mb: dict):
+    """The multiplier's loss on a minibatch and (lagrange.method "lagrangian", not
+    frozen) its Adam step: (lambda_loss [], lambda_param [], lambda_opt_state)."""
+    lambda_loss, lambda_g = _lambda_grad(
+        lambda_param,
+        jnp.sum(mb["reward"]),
+        jnp.sum(mb["done"]),
+        step.hyper.threshold,
+        spec.mb_size,
+    )
+    if spec.lag.method != "lagrangian":
+        return lambda_loss, lambda_param, lambda_opt_state
+    l_updates, new_l_opt = spec.lambda_optimiser.update(lambda_g, lambda_opt_state)
+    new_lambda_param = lambda_param - step.lambda_lr * l_updates
+    frozen = step.lambda_frozen
+    new_lambda_param = jnp.where(frozen, lambda_param, new_lambda_param)
+    new_l_opt = jax.tree.map(
+        lambda new, old: jnp.where(frozen, old, new), new_l_opt, lambda_opt_state
+    )
+    return lambda_loss, new_lambda_param, new_l_opt
+
+
+def _minibatch_step(spec: TrainSpec, step: _Step, carry, xs):
+    """One Adam step of the copilot and one of the multiplier on one minibatch."""
+    nets, opt_state, lambda_param, lambda_opt_state = carry
+    mb, key = xs
+    lam = (
+        losses.lagrange_multiplier(lambda_param)
+        if spec.lag.method != "fixed"
+        else step.hyper.lambda_init
+    )
+    (total, aux), grads = _copilot_grad(spec, nets, mb, lam, step.hyper, step.goal_gate, key)
+    warmup = step.warmup
+    # warm-up trains the value only: the policy's gradient is zeroed before the
+    # clip (so it does not eat the norm budget) and its params kept as they were
+    grads = {
+        "policy": jax.tree.map(lambda g: jnp.where(warmup, 0.0, g), grads["policy"]),
+        "value": grads["value"],
+    }
+    grad_norm = optax.tree.norm(grads)
+    updates, new_opt_state = spec.optimiser.update(grads, opt_state, nets)
+    updates = jax.tree.map(lambda u: -step.lr * u, updates)
+    new_nets = optax.apply_updates(nets, updates)
+    new_nets = {
+        "policy": jax.tree.map(
+            lambda new, old: jnp.where(warmup, old, new), new_nets["policy"], nets["policy"]
+        ),
+        "value": new_nets["value"],
+    }
+    lambda_loss, new_lambda_param, new_l_opt = lagrange_step(
+        spec, step, lambda_param, lambda_opt_state, mb
+    )
+    out = dict(aux, loss=total, lambda_loss=lambda_loss, grad_norm=grad_norm)
+    return (new_nets, new_opt_state, new_lambda_param, new_l_opt), out
+
+
+def _epoch(spec: TrainSpec, step: _Step, data: dict, carry, key):
+    """One pass over the shuffled batch in `n_mb` minibatches."""
+    k_perm, k_mb = jax.random.split(key)
+    perm = jax.random.permutation(k_perm, spec.batch)
+    shape = (spec.n_mb, spec.mb_size)
+    shuffled = jax.tree.map(lambda x: x[perm].reshape(shape + x.shape[1:]), data)
+    # each device takes its share of every minibatch: the gradient of the mean
+    # loss becomes a sum of per-device parts (an all-reduce); the minibatches
+    # themselves hold the same transitions as on one device
+    shuffled = sharding.over_envs(spec.mesh, shuffled, axis=1)
+    return jax.lax.scan(
+        functools.partial(_minibatch_step, spec, step),
+        carry,
+        (shuffled, jax.random.split(k_mb, spec.n_mb)),
+    )
+
+
+def pid_step(spec: TrainSpec, ts: TrainState, data: dict, lambda_param, lambda_frozen):
+    """lagrange.method "pid": the multiplier set by a PID controller on the batch's
+    constraint margin (unless frozen): (pid state, lambda_param [])."""
+    lag = spec.lag
+    margin = losses.constraint_margin(
+        jnp.sum(data["reward"]), jnp.sum(data["done"]), ts.hyper.threshold, spec.batch
+    )
+    new_pid, lam = losses.pid_update(ts.pid, -margin, lag.pid_kp, lag.pid_ki, lag.pid_kd)
+    lam = jnp.maximum(lam, 1e-6)
+    new_param = losses.inverse_softplus(lam)
+    pid = jax.tree.map(lambda new, old: jnp.where(lambda_frozen, old, new), new_pid, ts.pid)
+    return pid, jnp.where(lambda_frozen, lambda_param, new_param)
+
+
+def optimise(spec: TrainSpec, ts: TrainState, data: dict, warmup, lambda_frozen, lr_scale):
+    """`ppo.epochs` epochs of minibatch steps on `data` (`training_batch`), then the PID
+    multiplier if used: (train state, mean of each loss statistic, lr)."""
+    hyper = ts.hyper
+    step = _Step(
+        hyper=hyper,
+        goal_gate=ts.copilot.goal_gate,
+        warmup=warmup,
+        lambda_frozen=lambda_frozen,
+        lr=hyper.lr * lr_scale,
+        lambda_lr=hyper.lambda_lr * lr_scale,
+    )
+    key, k_epochs = jax.random.split(ts.key)
+    nets = {"policy": ts.copilot.policy, "value": ts.copilot.value}
+    carry = (nets, ts.opt_state, ts.lambda_param, ts.lambda_opt_state)
+    carry, stats = jax.lax.scan(
+        functools.partial(_epoch, spec, step, data),
+        carry,
+        jax.random.split(k_epochs, spec.ppo.epochs),
+    )
+    nets, opt_state, lambda_param, lambda_opt_state = carry
+    pid = ts.pid
+    if spec.lag.method == "pid":
+        pid, lambda_param = pid_step(spec, ts, data, lambda_param, lambda_frozen)
+    ts = ts.replace(
+        copilot=ts.copilot.replace(policy=nets["policy"], value=nets["value"]),
+        opt_state=opt_state,
+        lambda_param=lambda_param,
+        lambda_opt_state=lambda_opt_state,
+        pid=pid,
+        key=key,
+    )
+    return ts, jax.tree.map(jnp.mean, stats), step.lr
+
+
+def update(spec: TrainSpec, ts: TrainState, _=None):
+    """One update: rollout, advantages, epochs of minibatch steps, the multiplier.
+    Returns (train state, metrics dict of [] values, METRIC_NAMES)."""
+    steps_before = ts.env_steps
+    warmup = steps_before < spec.ppo.warmup_steps
+    lambda_frozen = steps_before < spec.lag.start_step
+    lr_scale = lr_factor(spec, steps_before)
+    ts, traj, last_value = rollout(spec, ts, warmup)
+    data = training_batch(spec, traj, last_value, ts.hyper)
+    ts, stats, lr = optimise(spec, ts, data, warmup, lambda_frozen, lr_scale)
+    ts = ts.replace(update=ts.update + 1, env_steps=ts.env_steps + spec.batch)
+    done = jnp.maximum(traj.terminated, traj.truncated)
+    episodes = jnp.sum(done)
+    per_episode = lambda x: jnp.sum(x) / jnp.maximum(episodes, 1.0)  # noqa: E731
+    metrics = dict(
+        stats,
+        update=ts.update,
+        env_steps=ts.env_steps,
+        episodes=episodes,
+        episode_return=per_episode(traj.ended_return),
+        constraint_return=per_episode(traj.ended_cost_return),
+        constraint_margin=losses.constraint_margin(
+            jnp.sum(traj.reward), episodes, ts.hyper.threshold, spec.batch
+        ),
+        success_rate=per_episode(traj.success),
+        crash_rate=per_episode(traj.crash),
+        residual_norm=jnp.mean(traj.residual_norm),
+        **{"lambda": current_lambda(spec, ts)},
+        lr=lr,
+        warmup=warmup.astype(jnp.float32),
+        lambda_frozen=lambda_frozen.astype(jnp.float32),
+    )
+    return ts, {k: metrics[k] for k in METRIC_NAMES}
+
+
+def _placed_update(spec: TrainSpec, ts: TrainState, _):
+    ts, metrics = update(spec, _place_train_state(spec.mesh, ts))
+    return _place_train_state(spec.mesh, ts), metrics
+
+
+def run_updates(spec: TrainSpec, ts: TrainState, n_updates: int):
+    """`n_updates` (static) updates scanned: (train state, metrics of [n_updates])."""
+    return jax.lax.scan(functools.partial(_placed_update, spec), ts, None, length=n_updates)
+
+
+# ----------------------------------------------------------------------------- trainer
 
 _TRAINERS: dict = {}
 
@@ -228,389 +771,17 @@ def make_trainer(config: TrainConfig, pilot=None, axis_name: str | None = None) 
     outer vmap a sweep runs `run_updates` under (rsajax.sweep), so that the rollout's
     conditional work is skipped for all members at once."""
     if pilot is not None or axis_name is not None:
-        return _build_trainer(config, pilot, axis_name)
-    core = dataclasses.replace(config, total_steps=1, log=LogConfig())
-    if core not in _TRAINERS:
-        _TRAINERS[core] = _build_trainer(core, None)
-    return _TRAINERS[core]._replace(n_updates=derived(config).n_updates)
+        return _bind(make_spec(config, pilot, axis_name))
+    key = dataclasses.replace(config, total_steps=1, log=LogConfig())
+    if key not in _TRAINERS:
+        _TRAINERS[key] = _bind(make_spec(key))
+    return _TRAINERS[key]._replace(n_updates=derived(config).n_updates)
 
 
-def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> Trainer:
-    d = derived(config)
-    ppo, lag, env_cfg = config.ppo, config.lagrange, config.env
-    n_envs, n_steps = env_cfg.n_envs, ppo.rollout_steps
-    batch, mb_size, n_mb = d.batch_size, ppo.minibatch_size, d.n_minibatches
-    world, world_params = make_config_world(env_cfg)
-    family = cp.world_family(env_cfg.name)
-    if pilot is None:
-        pilot = pilot_factory.pilot_from_config(config, world_params)
-    obs_size, act_size = world.observation_size, world.action_size
-    mesh = env_mesh(config)  # None on one device: no sharding constraints at all
-    optimiser = _adam(ppo.adam_eps, ppo.max_grad_norm)
-    lambda_optimiser = _adam(ppo.adam_eps)
-
-    def v_step(state, action):
-        return batched_autoreset_step(world, state, action, world_params, axis_name)
-
-    def lr_factor(env_steps):
-        n_decays = (env_steps // ppo.lr_decay_every).astype(jnp.float32)
-        return jnp.power(jnp.float32(ppo.lr_decay_factor), n_decays)
-
-    def pilot_params(hyper: Hyper):
-        # a sweep's union pilot flies the member its state names; one pilot as it is
-        return pilots.select_member(pilot, hyper.pilot_index)
-
-    def init(key: jax.Array, hyper: Hyper | None = None) -> TrainState:
-        """A fresh train state; `hyper` (default: the config's) as rsajax.sweep gives it."""
-        hyper = hyper_from_config(config) if hyper is None else hyper
-        key, k_cop, k_env, k_pilot_init, k_pilot_act = jax.random.split(key, 5)
-        # always the full layout, gated: runs that do and do not see the goal share a
-        # shape (a sweep vmaps them together); export drops a closed gate's goal rows
-        copilot = cp.init_copilot(
-            k_cop, family, obs_size, act_size, tuple(ppo.hidden), True, hyper.goal_visible
-        )
-        env_state = make_reset_pool(world, world_params, k_env, n_envs)
-        if env_cfg.stagger_start:
-            key, k_stagger = jax.random.split(key)
-            elapsed = jax.random.randint(k_stagger, (n_envs,), 0, core.time_limit(world_params))
-            env_state = jax.vmap(core.with_elapsed_steps)(env_state, elapsed)
-        # autoreset_step adds the finished episode's last obs; give the carry that leaf too
-        env_state = env_state.replace(info={**env_state.info, "final_obs": env_state.obs})
-        pilot_state = pilot.init(k_pilot_init, n_envs)
-        pilot_action, pilot_state = pilot.act(
-            pilot_params(hyper), pilot_state, env_state.obs, k_pilot_act
-        )
-        lambda_param = losses.lagrange_param_init(hyper.lambda_init)
-        zeros = jnp.zeros((n_envs,), jnp.float32)
-        ts = TrainState(
-            copilot=copilot,
-            opt_state=optimiser.init({"policy": copilot.policy, "value": copilot.value}),
-            lambda_param=lambda_param,
-            lambda_opt_state=lambda_optimiser.init(lambda_param),
-            pid=losses.pid_init(hyper.lambda_init, lag.pid_ki if lag.pid_ki > 0 else 1.0),
-            env_state=env_state,
-            pilot_state=pilot_state,
-            pilot_action=pilot_action.astype(jnp.float32),
-            episode_return=zeros,
-            episode_cost_return=zeros,
-            key=key,
-            update=jnp.zeros((), jnp.int32),
-            env_steps=jnp.zeros((), jnp.int32),
-            hyper=hyper,
-        )
-        return _place_train_state(mesh, ts)
-
-    def current_lambda(ts: TrainState) -> jax.Array:
-        if lag.method in ("lagrangian", "pid"):  # pid stores lambda's parameter too
-            return losses.lagrange_multiplier(ts.lambda_param)
-        return ts.hyper.lambda_init
-
-    # ---------------------------------------------------------------- rollout
-
-    def rollout(ts: TrainState, warmup: jax.Array):
-        copilot = ts.copilot
-        flying_pilot = pilot_params(ts.hyper)
-        if env_cfg.reset_pool:
-            key, k_roll, k_pool = jax.random.split(ts.key, 3)
-            pool = make_reset_pool(world, world_params, k_pool, env_cfg.reset_pool)
-        else:
-            key, k_roll = jax.random.split(ts.key)
-
-        def one_step(carry, key):
-            (env_state, pilot_state, pilot_action, ep_ret, ep_cost), pool_used = carry
-            k_res, k_pilot, k_reset, k_trunc = jax.random.split(key, 4)
-            obs = env_state.obs
-            mean, log_std = cp.policy_dist(copilot, obs, pilot_action)
-            drawn = gaussian_sample(k_res, mean, log_std)
-            # warm-up: the mean (0 for the zero head), and exactly 0 whatever the params
-            raw = jnp.where(warmup, jnp.zeros_like(mean), drawn)
-            log_prob = gaussian_log_prob(raw, mean, log_std)
-            value = cp.value(copilot, obs, pilot_action)
-            residual = jnp.clip(raw, -cp.RESIDUAL_LIMIT, cp.RESIDUAL_LIMIT)
-            applied = cp.apply_residual(pilot_action, residual)
-            if env_cfg.reset_pool:
-                stepped, pool_used = pooled_autoreset_step(
-                    world, env_state, applied, world_params, pool, pool_used, axis_name
-                )
-            else:
-                stepped = v_step(env_state, applied)
-            env_reward = stepped.reward
-            reward = env_reward
-            if env_cfg.fuel_term:
-                reward = reward + fuel_term(applied, pilot_action)
-            info = stepped.info
-            terminated, truncated = info["terminated"], info["truncated"]
-            done = stepped.done
-
-            def truncation_values(_):
-                # bootstrap value of the finished episode's last obs, with the pilot's
-                # action there (its state before the reset); the new state is discarded
-                final_obs = info["final_obs"]
-                final_action, _ = pilot.act(flying_pilot, pilot_state, final_obs, k_trunc)
-                return cp.value(copilot, final_obs, final_action) * truncated
-
-            # ppo.time_limit "terminal" (bootstrap 0): a time-limit end is treated as a
-            # crash is, nothing follows it (the original code's targets)
-            bootstrap = ts.hyper.bootstrap_time_limit
-            trunc_value = (
-                jax.lax.cond(
-                    any_across(jnp.any(truncated * bootstrap > 0.5), axis_name),
-                    truncation_values,
-                    lambda _: jnp.zeros_like(value),
-                    None,
-                )
-                * bootstrap
-            )
-            pilot_state = pilots.reset_done(pilot, pilot_state, done, k_reset, flying_pilot)
-            next_action, pilot_state = pilot.act(flying_pilot, pilot_state, stepped.obs, k_pilot)
-            ep_ret = ep_ret + env_reward
-            ep_cost = ep_cost + reward
-            transition = Transition(
-                obs=obs,
-                pilot_action=pilot_action,
-                raw_residual=raw,
-                log_prob=log_prob,
-                value=value,
-                reward=reward,
-                env_reward=env_reward,
-                terminated=terminated,
-                truncated=truncated,
-                truncation_value=trunc_value,
-                ended_return=ep_ret * done,
-                ended_cost_return=ep_cost * done,
-                success=info["success"] * done,
-                crash=info["crash"] * done,
-                residual_norm=losses.safe_norm(residual),
-            )
-            carry = (
-                stepped,
-                pilot_state,
-                next_action.astype(jnp.float32),
-                ep_ret * (1.0 - done),
-                ep_cost * (1.0 - done),
-            )
-            # each device keeps stepping its own envs (and records their transitions)
-            over_envs = sharding.over_envs
-            return (over_envs(mesh, carry), pool_used), over_envs(mesh, transition)
-
-        carry = (ts.env_state, ts.pilot_state, ts.pilot_action, ts.episode_return,
-                 ts.episode_cost_return)  # fmt: skip
-        carry, traj = jax.lax.scan(
-            one_step, (carry, jnp.zeros((), jnp.int32)), jax.random.split(k_roll, n_steps)
-        )
-        (env_state, pilot_state, pilot_action, ep_ret, ep_cost), _ = carry
-        last_value = cp.value(copilot, env_state.obs, pilot_action)
-        ts = ts.replace(
-            env_state=env_state,
-            pilot_state=pilot_state,
-            pilot_action=pilot_action,
-            episode_return=ep_ret,
-            episode_cost_return=ep_cost,
-            key=key,
-        )
-        return ts, traj, last_value
-
-    # ---------------------------------------------------------------- losses
-
-    def copilot_loss(nets, mb, lam, hyper, goal_gate, key):
-        copilot = cp.CopilotParams(
-            policy=nets["policy"],
-            value=nets["value"],
-            family=family,
-            full_obs=True,
-            action_size=act_size,
-            hidden=tuple(ppo.hidden),
-            goal_gate=goal_gate,
-        )
-        mean, log_std = cp.policy_dist(copilot, mb["obs"], mb["pilot_action"])
-        log_prob = gaussian_log_prob(mb["raw_residual"], mean, log_std)
-        surrogate, clip_fraction = losses.ppo_surrogate_loss(
-            log_prob, mb["log_prob"], mb["advantage"], ppo.clip
-        )
-        values = cp.value(copilot, mb["obs"], mb["pilot_action"])
-        if ppo.clip_value_loss:
-            value_loss = losses.clipped_value_loss(values, mb["value"], mb["target"], ppo.clip)
-        else:
-            value_loss = losses.value_loss(values, mb["target"])
-        entropy = jnp.mean(gaussian_entropy(log_std))
-        penalty = losses.residual_penalty(gaussian_sample(key, mean, log_std), ppo.huber_delta)
-        total = losses.constrained_loss(
-            penalty,
-            surrogate,
-            value_loss,
-            entropy,
-            lam,
-            ppo.vf_coef,
-            hyper.ent_coef,
-            hyper.separate_loss > 0.5,
-        )
-        approx_kl = jnp.mean(
-            (jnp.exp(log_prob - mb["log_prob"]) - 1.0) - (log_prob - mb["log_prob"])
-        )
-        aux = dict(
-            surrogate_loss=surrogate,
-            value_loss=value_loss,
-            entropy=entropy,
-            penalty=penalty,
-            approx_kl=approx_kl,
-            clip_fraction=clip_fraction,
-        )
-        return total, aux
-
-    copilot_grad = jax.value_and_grad(copilot_loss, has_aux=True)
-    lambda_grad = jax.value_and_grad(losses.lagrange_loss)
-
-    def optimise(ts: TrainState, traj: Transition, last_value, warmup, lambda_frozen, lr_scale):
-        advantages, targets = losses.gae(
-            traj.reward,
-            traj.value,
-            traj.terminated,
-            traj.truncated,
-            traj.truncation_value,
-            last_value,
-            ts.hyper.gamma,
-            ppo.gae_lambda,
-        )
-        if ppo.normalize_advantages:
-            advantages = losses.normalize_advantages(advantages)
-        flat = lambda x: x.reshape((batch,) + x.shape[2:])  # noqa: E731
-        data = {
-            "obs": flat(traj.obs),
-            "pilot_action": flat(traj.pilot_action),
-            "raw_residual": flat(traj.raw_residual),
-            "log_prob": flat(traj.log_prob),
-            "value": flat(traj.value),
-            "advantage": flat(advantages),
-            "target": flat(targets),
-            "reward": flat(traj.reward),
-            "done": flat(jnp.maximum(traj.terminated, traj.truncated)),
-        }
-        hyper = ts.hyper
-        goal_gate = ts.copilot.goal_gate
-        lr = hyper.lr * lr_scale
-        lambda_lr = hyper.lambda_lr * lr_scale
-
-        def minibatch_step(carry, xs):
-            nets, opt_state, lambda_param, lambda_opt_state = carry
-            mb, key = xs
-            lam = (
-                losses.lagrange_multiplier(lambda_param)
-                if lag.method != "fixed"
-                else hyper.lambda_init
-            )
-            (total, aux), grads = copilot_grad(nets, mb, lam, hyper, goal_gate, key)
-            # warm-up trains the value only: the policy's gradient is zeroed before the
-            # clip (so it does not eat the norm budget) and its params kept as they were
-            grads = {
-                "policy": jax.tree.map(lambda g: jnp.where(warmup, 0.0, g), grads["policy"]),
-                "value": grads["value"],
-            }
-            grad_norm = optax.tree.norm(grads)
-            updates, new_opt_state = optimiser.update(grads, opt_state, nets)
-            updates = jax.tree.map(lambda u: -lr * u, updates)
-            new_nets = optax.apply_updates(nets, updates)
-            new_nets = {
-                "policy": jax.tree.map(
-                    lambda new, old: jnp.where(warmup, old, new), new_nets["policy"], nets["policy"]
-                ),
-                "value": new_nets["value"],
-            }
-            lambda_loss, lambda_g = lambda_grad(
-                lambda_param,
-                jnp.sum(mb["reward"]),
-                jnp.sum(mb["done"]),
-                hyper.threshold,
-                mb_size,
-            )
-            if lag.method == "lagrangian":
-                l_updates, new_l_opt = lambda_optimiser.update(lambda_g, lambda_opt_state)
-                new_lambda_param = lambda_param - lambda_lr * l_updates
-                frozen = lambda_frozen
-                new_lambda_param = jnp.where(frozen, lambda_param, new_lambda_param)
-                new_l_opt = jax.tree.map(
-                    lambda new, old: jnp.where(frozen, old, new), new_l_opt, lambda_opt_state
-                )
-            else:
-                new_lambda_param, new_l_opt = lambda_param, lambda_opt_state
-            out = dict(aux, loss=total, lambda_loss=lambda_loss, grad_norm=grad_norm)
-            return (new_nets, new_opt_state, new_lambda_param, new_l_opt), out
-
-        def epoch(carry, key):
-            k_perm, k_mb = jax.random.split(key)
-            perm = jax.random.permutation(k_perm, batch)
-            shuffled = jax.tree.map(lambda x: x[perm].reshape((n_mb, mb_size) + x.shape[1:]), data)
-            # each device takes its share of every minibatch: the gradient of the mean
-            # loss becomes a sum of per-device parts (an all-reduce); the minibatches
-            # themselves hold the same transitions as on one device
-            shuffled = sharding.over_envs(mesh, shuffled, axis=1)
-            return jax.lax.scan(minibatch_step, carry, (shuffled, jax.random.split(k_mb, n_mb)))
-
-        key, k_epochs = jax.random.split(ts.key)
-        nets = {"policy": ts.copilot.policy, "value": ts.copilot.value}
-        carry = (nets, ts.opt_state, ts.lambda_param, ts.lambda_opt_state)
-        carry, stats = jax.lax.scan(epoch, carry, jax.random.split(k_epochs, ppo.epochs))
-        nets, opt_state, lambda_param, lambda_opt_state = carry
-        pid = ts.pid
-        if lag.method == "pid":
-            margin = losses.constraint_margin(
-                jnp.sum(data["reward"]), jnp.sum(data["done"]), hyper.threshold, batch
-            )
-            new_pid, lam = losses.pid_update(pid, -margin, lag.pid_kp, lag.pid_ki, lag.pid_kd)
-            lam = jnp.maximum(lam, 1e-6)
-            new_param = losses.inverse_softplus(lam)
-            pid = jax.tree.map(lambda new, old: jnp.where(lambda_frozen, old, new), new_pid, pid)
-            lambda_param = jnp.where(lambda_frozen, lambda_param, new_param)
-        ts = ts.replace(
-            copilot=ts.copilot.replace(policy=nets["policy"], value=nets["value"]),
-            opt_state=opt_state,
-            lambda_param=lambda_param,
-            lambda_opt_state=lambda_opt_state,
-            pid=pid,
-            key=key,
-        )
-        return ts, jax.tree.map(jnp.mean, stats), lr
-
-    # ---------------------------------------------------------------- one update
-
-    def update(ts: TrainState, _):
-        steps_before = ts.env_steps
-        warmup = steps_before < ppo.warmup_steps
-        lambda_frozen = steps_before < lag.start_step
-        lr_scale = lr_factor(steps_before)
-        ts, traj, last_value = rollout(ts, warmup)
-        ts, stats, lr = optimise(ts, traj, last_value, warmup, lambda_frozen, lr_scale)
-        ts = ts.replace(update=ts.update + 1, env_steps=ts.env_steps + batch)
-        done = jnp.maximum(traj.terminated, traj.truncated)
-        episodes = jnp.sum(done)
-        per_episode = lambda x: jnp.sum(x) / jnp.maximum(episodes, 1.0)  # noqa: E731
-        metrics = dict(
-            stats,
-            update=ts.update,
-            env_steps=ts.env_steps,
-            episodes=episodes,
-            episode_return=per_episode(traj.ended_return),
-            constraint_return=per_episode(traj.ended_cost_return),
-            constraint_margin=losses.constraint_margin(
-                jnp.sum(traj.reward), episodes, ts.hyper.threshold, batch
-            ),
-            success_rate=per_episode(traj.success),
-            crash_rate=per_episode(traj.crash),
-            residual_norm=jnp.mean(traj.residual_norm),
-            **{"lambda": current_lambda(ts)},
-            lr=lr,
-            warmup=warmup.astype(jnp.float32),
-            lambda_frozen=lambda_frozen.astype(jnp.float32),
-        )
-        return ts, {k: metrics[k] for k in METRIC_NAMES}
-
-    def placed_update(ts: TrainState, _):
-        ts, metrics = update(_place_train_state(mesh, ts), None)
-        return _place_train_state(mesh, ts), metrics
-
-    def run_updates(ts: TrainState, n_updates: int):
-        return jax.lax.scan(placed_update, ts, None, length=n_updates)
-
-    jitted = jax.jit(run_updates, static_argnums=1)
+def _bind(spec: TrainSpec) -> Trainer:
+    """The functions above with `spec` bound, `init` and `run_chunk` jitted."""
+    bound_run = functools.partial(run_updates, spec)
+    jitted = jax.jit(bound_run, static_argnums=1)
 
     def run_chunk(ts: TrainState, n_updates: int):
         if int(n_updates) < 1:
@@ -618,14 +789,15 @@ def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> 
         return jitted(ts, int(n_updates))
 
     return Trainer(
-        init=jax.jit(init),
+        init=jax.jit(functools.partial(init_state, spec)),
         run_chunk=run_chunk,
-        run_updates=run_updates,
-        n_updates=d.n_updates,
-        world=world,
-        world_params=world_params,
-        pilot=pilot,
-        rollout=rollout,
+        run_updates=bound_run,
+        n_updates=derived(spec.config).n_updates,
+        world=spec.world,
+        world_params=spec.world_params,
+        pilot=spec.pilot,
+        rollout=functools.partial(rollout, spec),
+        spec=spec,
     )
 
 
