@@ -51,7 +51,7 @@ import optax
 from flax import struct
 
 from rsajax import copilot as cp
-from rsajax import losses, pilot_factory, pilots, sharding
+from rsajax import losses, pilot_factory, pilots, sharding, shared_control
 from rsajax.config import LogConfig, TrainConfig, derived
 from rsajax.envs import core
 from rsajax.envs import make as make_world
@@ -367,9 +367,10 @@ class _Flight(NamedTuple):
 
 def _rollout_step(spec: TrainSpec, flight: _Flight, carry, key):
     """One step of every env: the pilot's action (computed the step before) plus the
-    copilot's residual, clipped, stepped with auto-reset; the pilot then acts on the new
-    observation. carry = ((env_state, pilot_state, pilot_action [n, act], episode_return
-    [n], episode_cost_return [n]), pool entries used []); returns (carry, Transition)."""
+    copilot's residual, clipped, stepped with auto-reset (rsajax.shared_control.step);
+    the pilot then acts on the new observation. carry = ((env_state, pilot_state,
+    pilot_action [n, act], episode_return [n], episode_cost_return [n]), pool entries
+    used []); returns (carry, Transition)."""
     (env_state, pilot_state, pilot_action, ep_ret, ep_cost), pool_used = carry
     pilot, copilot, axis_name = spec.pilot, flight.copilot, spec.axis_name
     k_res, k_pilot, k_reset, k_trunc = jax.random.split(key, 4)
@@ -381,15 +382,21 @@ def _rollout_step(spec: TrainSpec, flight: _Flight, carry, key):
     log_prob = gaussian_log_prob(raw, mean, log_std)
     value = cp.value(copilot, obs, pilot_action)
     residual = jnp.clip(raw, -cp.RESIDUAL_LIMIT, cp.RESIDUAL_LIMIT)
-    applied = cp.apply_residual(pilot_action, residual)
+    world, world_params = spec.world, spec.world_params
     if spec.config.env.reset_pool:
-        stepped, pool_used = pooled_autoreset_step(
-            spec.world, env_state, applied, spec.world_params, flight.pool, pool_used, axis_name
-        )
+
+        def world_step(state, action):
+            return pooled_autoreset_step(
+                world, state, action, world_params, flight.pool, pool_used, axis_name
+            )
     else:
-        stepped = batched_autoreset_step(
-            spec.world, env_state, applied, spec.world_params, axis_name
-        )
+
+        def world_step(state, action):
+            return batched_autoreset_step(world, state, action, world_params, axis_name), pool_used
+
+    (stepped, pool_used), applied, _ = shared_control.step(
+        world_step, env_state, pilot_action, residual
+    )
     env_reward = stepped.reward
     reward = env_reward
     if spec.config.env.fuel_term:

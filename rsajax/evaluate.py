@@ -4,7 +4,8 @@
 jitted `lax.scan` runs `max_steps` agent steps. Each env stops counting at its first done
 step (its state, pilot state and statistics are frozen from then on), so there is no
 Python loop over episodes and no auto-reset. The applied action is
-clip(pilot_action + residual, -1, 1), as in training.
+clip(pilot_action + residual, -1, 1), stepped by rsajax.shared_control.step as in
+training and play.
 
 The CLI resolves models (the paper's release under ../shared/rsa_release by default, or the
 project's own files), refuses bad input before anything is compiled, prints the rates with
@@ -29,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rsajax import paper, stats
+from rsajax import paper, shared_control, stats
 
 __all__ = [
     "Copilot",
@@ -196,7 +197,10 @@ def _rollout(
     reset_keys = jax.random.split(reset_key, n_episodes)
     states = jax.vmap(world.reset, in_axes=(0, None))(reset_keys, world_params)
     pilot_state = pilot_init(pilot_key, n_episodes)
-    step = jax.vmap(world.step, in_axes=(0, 0, None))
+
+    def step(states, applied):
+        return jax.vmap(world.step, in_axes=(0, 0, None))(states, applied, world_params)
+
     n = n_episodes
     zeros = jnp.zeros((n,), jnp.float32)
     false = jnp.zeros((n,), bool)
@@ -218,17 +222,13 @@ def _rollout(
         pilot_key_t, copilot_key_t = jax.random.split(jax.random.fold_in(loop_key, t))
         obs = c["states"].obs
         pilot_action, new_pilot_state = pilot_act(pilot_params, c["pilot_state"], obs, pilot_key_t)
-        if copilot_act is None:
-            residual = jnp.zeros_like(pilot_action)
-        else:
-            residual = copilot_act(
-                copilot_params, obs, pilot_action, copilot_key_t, deterministic_copilot
-            )
-        applied = jnp.clip(pilot_action + residual, -1.0, 1.0)
-        finite = jnp.all(jnp.isfinite(applied), axis=-1)
+        residual = shared_control.copilot_residual(
+            copilot_act, copilot_params, obs, pilot_action, copilot_key_t, deterministic_copilot
+        )
         # NaN never enters the world: a bad action becomes 0 and is reported after the scan.
-        applied = jnp.where(finite[:, None], applied, 0.0)
-        stepped = step(c["states"], applied, world_params)
+        stepped, applied, finite = shared_control.step(
+            step, c["states"], pilot_action, residual, guard_nonfinite=True
+        )
         live = c["alive"]
         done = stepped.done > 0.5
         ended = live & done

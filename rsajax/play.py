@@ -7,8 +7,9 @@
 Three layers, so that everything but the drawing is testable without a display:
 
 - `Stepper`: one env and an optional copilot, one jitted function per step
-  (copilot residual -> clip(a_h + a_r, -1, 1) -> world.step). A `residual_gain` of 0 is
-  the placebo (a_r = 0) and runs the very same compiled code as the real copilot.
+  (copilot residual -> clip(a_h + a_r, -1, 1) -> world.step, rsajax.shared_control).
+  A `residual_gain` of 0 is the placebo (a_r = 0) and runs the very same compiled code
+  as the real copilot.
 - `PlayLoop`: the state machine READY -> FLYING -> ENDED -> READY ... -> FINISHED, the
   score, the outcome message and the episode counter; it calls `on_episode_end` with the
   finished episode's trajectory (recording, study logging).
@@ -107,6 +108,8 @@ class Stepper:
         import jax
         import jax.numpy as jnp
 
+        from rsajax import shared_control
+
         if world is None:
             from rsajax import envs
 
@@ -118,22 +121,22 @@ class Stepper:
         self.has_copilot = copilot is not None
         self.action_size = int(world.action_size)
         self.residual_gain = 1.0
-        act_size = self.action_size
 
         def reset(key):
             return world.reset(key, params)
 
+        def world_step(state, applied):
+            return world.step(state, applied, params)
+
         def step(state, pilot_action, copilot, gain, key):
             key, sub = jax.random.split(key)
-            if copilot_act is None:
-                residual = jnp.zeros((act_size,), jnp.float32)
-            else:
-                residual = copilot_act(
-                    copilot, state.obs[None], pilot_action[None], sub, deterministic_copilot
-                )[0]
+            residual = shared_control.copilot_residual(
+                copilot_act, copilot, state.obs[None], pilot_action[None], sub,
+                deterministic_copilot,
+            )[0]  # fmt: skip
+            if copilot_act is not None:
                 residual = jnp.where(gain > 0.0, residual * gain, jnp.zeros_like(residual))
-            applied = jnp.clip(pilot_action + residual, -1.0, 1.0)
-            new_state = world.step(state, applied, params)
+            new_state, applied, _ = shared_control.step(world_step, state, pilot_action, residual)
             summary = (
                 new_state.reward,
                 new_state.done,
