@@ -365,6 +365,15 @@ class _Flight(NamedTuple):
     bootstrap: jax.Array  # [] float32, 1: bootstrap the value through a time-limit end
 
 
+def _autoreset(spec: TrainSpec, pool, pool_used, state, action):
+    """The trainer's world step: every env stepped, the finished ones restarted (from
+    `pool` when env.reset_pool). Returns (state, pool entries used [])."""
+    world, params, axis_name = spec.world, spec.world_params, spec.axis_name
+    if spec.config.env.reset_pool:
+        return pooled_autoreset_step(world, state, action, params, pool, pool_used, axis_name)
+    return batched_autoreset_step(world, state, action, params, axis_name), pool_used
+
+
 def _rollout_step(spec: TrainSpec, flight: _Flight, carry, key):
     """One step of every env: the pilot's action (computed the step before) plus the
     copilot's residual, clipped, stepped with auto-reset (rsajax.shared_control.step);
@@ -382,18 +391,7 @@ def _rollout_step(spec: TrainSpec, flight: _Flight, carry, key):
     log_prob = gaussian_log_prob(raw, mean, log_std)
     value = cp.value(copilot, obs, pilot_action)
     residual = jnp.clip(raw, -cp.RESIDUAL_LIMIT, cp.RESIDUAL_LIMIT)
-    world, world_params = spec.world, spec.world_params
-    if spec.config.env.reset_pool:
-
-        def world_step(state, action):
-            return pooled_autoreset_step(
-                world, state, action, world_params, flight.pool, pool_used, axis_name
-            )
-    else:
-
-        def world_step(state, action):
-            return batched_autoreset_step(world, state, action, world_params, axis_name), pool_used
-
+    world_step = functools.partial(_autoreset, spec, flight.pool, pool_used)
     (stepped, pool_used), applied, _ = shared_control.step(
         world_step, env_state, pilot_action, residual
     )
