@@ -22,7 +22,21 @@ Schedules are functions of the env steps taken before the update:
 - both learning rates are multiplied by lr_decay_factor every lr_decay_every env steps.
 
 With `n_devices` other than 1 the envs are split over several devices and the gradients
-all-reduced (the "devices" section below; docs/training.md, "Several devices and hosts").
+all-reduced (rsajax.sharding; docs/training.md, "Several devices and hosts").
+
+The update reads top-down as module-level functions over a static `TrainSpec` (the
+world, the pilot, the optimisers, the sizes; `make_spec`), each pure and jittable:
+
+    update(spec, ts)
+      rollout(spec, ts, warmup)                 _rollout_step per step (scan)
+      training_batch(spec, traj, v, hyper)      GAE advantages and targets, flattened
+      optimise(spec, ts, data, ...)             epochs -> minibatches (scan of scans):
+        copilot_loss, lagrange_step               the copilot's and the multiplier's step
+        pid_step                                  lagrange.method "pid", after the epochs
+    run_updates(spec, ts, n)                    updates scanned
+
+`make_trainer` binds a spec to them (and jits `init_state` and `run_updates`). The
+pilots come from rsajax.pilot_factory, the auto-resets from rsajax.envs.core.
 """
 
 from __future__ import annotations
@@ -33,18 +47,22 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from flax import struct
-from jax.sharding import Mesh, NamedSharding
-from jax.sharding import PartitionSpec as P
 
 from rsajax import copilot as cp
-from rsajax import losses, pilots
+from rsajax import losses, pilot_factory, pilots, sharding, shared_control
 from rsajax.config import LogConfig, TrainConfig, derived
-from rsajax.envs import OUTCOME_KEYS, core
+from rsajax.envs import core
 from rsajax.envs import make as make_world
+from rsajax.envs.core import (
+    any_across,
+    batched_autoreset_step,
+    make_reset_pool,
+    pooled_autoreset_step,
+)
 from rsajax.networks import gaussian_entropy, gaussian_log_prob, gaussian_sample
+from rsajax.sharding import env_mesh
 
 __all__ = [
     "TrainState",
@@ -53,15 +71,8 @@ __all__ = [
     "Trainer",
     "make_trainer",
     "make_train",
-    "make_pilot",
-    "project_expert",
     "make_config_world",
     "fuel_term",
-    "batched_autoreset_step",
-    "make_reset_pool",
-    "pooled_autoreset_step",
-    "any_across",
-    "env_mesh",
     "METRIC_NAMES",
 ]
 
@@ -179,100 +190,7 @@ class Trainer(NamedTuple):
     world_params: Any
     pilot: Any
     rollout: Any = None
-
-
-# ----------------------------------------------------------------------------- pilots
-
-
-def _stateless_init(key, n_envs):
-    return jnp.zeros((n_envs,), jnp.float32)
-
-
-def _zero_pilot(action_size: int) -> pilots.Pilot:
-    """A pilot that never acts: the copilot alone flies (a test and ablation pilot)."""
-
-    def act(params, state, obs, key):
-        return jnp.zeros((obs.shape[0], action_size), jnp.float32), state
-
-    return pilots.Pilot((), _stateless_init, act, "zero", action_size)
-
-
-def _affine_expert(world_params) -> pilots.Pilot:
-    """The affine world's scripted controller (envs.affine.expert_action)."""
-    from rsajax.envs.affine import ACTION_SIZE, expert_action
-
-    def act(params, state, obs, key):
-        return expert_action(obs, params).astype(jnp.float32), state
-
-    return pilots.Pilot(world_params, _stateless_init, act, "affine_expert", ACTION_SIZE)
-
-
-def scripted_lunar_expert() -> pilots.Pilot:
-    """A hand-written lunar pilot that needs no model files (the `scripted` source).
-
-    A cascade of proportional-derivative loops on the raw observation: the horizontal
-    offset to the pad (obs[0] - obs[8]) and velocity set a desired tilt, the tilt error
-    drives the side engine; the height sets a desired sink rate, the sink-rate error
-    drives the main engine; with a leg on the ground it cuts the engines. Flown in
-    gymnasium's LunarLanderContinuous-v3 (pad at x = 0) it landed 20 of 20 episodes
-    (mean return 259); it is a stand-in expert for the laggy/noisy surrogates on a
-    machine without the paper's release, not a replica of the paper's TD3 expert.
-    """
-
-    def act(params, state, obs, key):
-        dx = obs[:, 0] - obs[:, 8]
-        height, vx, vy = obs[:, 1], obs[:, 2], obs[:, 3]
-        angle, spin = obs[:, 4], obs[:, 5]
-        legs = jnp.maximum(obs[:, 6], obs[:, 7])
-        # leaning left (angle > 0) pushes left: lean toward the pad, against the drift
-        tilt_target = jnp.clip(0.3 * dx + 1.0 * vx, -0.4, 0.4)
-        side = -jnp.clip(10.0 * (tilt_target - angle) - 10.0 * spin, -1.0, 1.0)
-        sink_target = -jnp.clip(0.05 + 0.5 * height, 0.05, 0.5) + 0.8 * jnp.abs(dx)
-        main = jnp.clip(10.0 * (sink_target - vy) - 0.5, -1.0, 1.0)
-        touching = legs > 0.5
-        main = jnp.where(touching, -1.0, main)
-        side = jnp.where(touching, 0.0, side)
-        return jnp.stack([main, side], axis=-1).astype(jnp.float32), state
-
-    return pilots.Pilot((), _stateless_init, act, "scripted_lunar", 2)
-
-
-PROJECT_EXPERTS = {"lunar": "lunar_lander.npz", "drone": "drone_reacher.npz"}
-
-
-def project_expert(family: str) -> pilots.Pilot:
-    """This project's own expert of a world family (`pilot.source: project`): the Brax PPO
-    expert shipped as models/experts/<world>.npz (docs/pilots.md), deterministic."""
-    from pathlib import Path
-
-    from rsajax import experts
-    from rsajax.config import ConfigError
-
-    name = PROJECT_EXPERTS.get(family)
-    path = Path(__file__).resolve().parents[1] / "models" / "experts" / str(name)
-    if name is None or not path.is_file():
-        raise ConfigError(f"pilot.source: no project expert for {family} worlds ({path})")
-    try:
-        return experts.load_expert(path, world=family)
-    except experts.ExpertError as error:
-        raise ConfigError(f"pilot.source: {error}") from error
-
-
-def _resolve_release(release_dir: str):
-    from pathlib import Path
-
-    from rsajax.config import ConfigError
-
-    candidates = [Path(release_dir)]
-    if not Path(release_dir).is_absolute():
-        candidates.append(Path(__file__).resolve().parents[1] / release_dir)
-    for c in candidates:
-        if c.is_dir():
-            return c
-    raise ConfigError(
-        f"pilot.release_dir: {release_dir!r} not found (tried {', '.join(map(str, candidates))});"
-        " set pilot.source=scripted to train without the paper's release"
-    )
+    spec: Any = None  # the TrainSpec the functions are bound to
 
 
 def make_config_world(env_cfg) -> tuple:
@@ -283,142 +201,6 @@ def make_config_world(env_cfg) -> tuple:
         k = env_cfg.solver_unroll
         world_params = world_params.replace(sweep_unroll=k, position_unroll=k)
     return world, world_params
-
-
-def make_pilot(config: TrainConfig, world, world_params):
-    """Build the configured pilot (rsajax.pilots for expert-based surrogates)."""
-    from rsajax.config import ConfigError
-
-    pc = config.pilot
-    family = cp.world_family(config.env.name)
-    if pc.kind == "zero":
-        return _zero_pilot(world.action_size)
-    if family == "affine":
-        base = _affine_expert(world_params)
-        if pc.kind == "expert":
-            return base
-    if family != "affine":
-        if pc.kind == "imitation":
-            if pc.source != "release":
-                raise ConfigError("pilot.kind: imitation needs pilot.source=release (BC models)")
-            folder = _resolve_release(pc.release_dir) / f"behavioral_cloning_agents_{family}"
-            try:
-                stack = pilots.release_bc_stack(folder, names=pc.bc_models or None)
-            except ValueError as error:
-                raise ConfigError(f"pilot.bc_models: {error}") from error
-            return pilots.imitation(stack, p_switch=pc.p_switch, shared=pc.shared_draws)
-        if pc.source == "release":
-            root = _resolve_release(pc.release_dir)
-            agent = "lunar_lander_agent" if family == "lunar" else "drone_reacher_agent"
-            ckpts = sorted((root / agent / "ckpts").glob("*.pt"))
-            if not ckpts:
-                raise ConfigError(f"pilot.release_dir: no checkpoint in {root / agent / 'ckpts'}")
-            loader = (
-                pilots.release_lunar_expert if family == "lunar" else pilots.release_drone_expert
-            )
-            base = loader(ckpts[-1])
-        elif pc.source == "project":
-            base = project_expert(family)
-        else:
-            if family != "lunar":
-                raise ConfigError(f"pilot.source: no scripted {family} pilot exists")
-            base = scripted_lunar_expert()
-    if pc.kind == "expert":
-        return base
-    if pc.kind == "laggy":
-        return pilots.laggy(base, p_repeat=pc.p_repeat, shared=pc.shared_draws)
-    if pc.kind == "noisy":
-        return pilots.noisy(base, p_noise=pc.p_noise, shared=pc.shared_draws)
-    raise ConfigError(f"pilot.kind: {pc.kind!r} is not available for world {config.env.name!r}")
-
-
-def any_across(flag: jax.Array, axis_name: str | None) -> jax.Array:
-    """`flag` ([] bool) or-ed over the members of an outer `vmap(..., axis_name=...)`, so a
-    `lax.cond` on it stays a branch under that vmap instead of becoming a select that runs
-    both sides (the sweep's runs then skip the resets together)."""
-    if axis_name is None:
-        return flag
-    return jax.lax.psum(flag.astype(jnp.int32), axis_name) > 0
-
-
-def batched_autoreset_step(world, state, action, params, axis_name: str | None = None):
-    """`envs.core.autoreset_step` for a batch of envs, bit-identical to
-    `jax.vmap(autoreset_step)`, but the resets are only computed in steps where some
-    env finished (a `lax.cond` on the whole batch; resetting a lander costs a physics
-    step, and most steps end no episode). state leaves [n, ...], action [n, act].
-    Under an outer vmap (over seeds) the cond becomes a select and both sides run,
-    unless that vmap's `axis_name` is given (`any_across`)."""
-    stepped, rng, reset_key, done = _step_batch(world, state, action, params)
-
-    def with_resets(_):
-        fresh = jax.vmap(world.reset, in_axes=(0, None))(reset_key, params)
-        return _restart_finished(stepped, fresh, done, rng)
-
-    def without_resets(_):
-        info = dict(stepped.info)
-        info["rng"] = rng
-        info["final_obs"] = stepped.obs
-        return stepped.replace(info=info)
-
-    return jax.lax.cond(any_across(jnp.any(done), axis_name), with_resets, without_resets, None)
-
-
-def _step_batch(world, state, action, params):
-    """One step of every env: (stepped, rng [n, 2] the envs' next keys, reset_key [n, 2]
-    the keys a reset in this step would use, done [n] bool)."""
-    stepped = jax.vmap(world.step, in_axes=(0, 0, None))(state, action, params)
-    keys = jax.vmap(jax.random.split)(stepped.info["rng"])  # [n, 2, 2]
-    return stepped, keys[:, 0], keys[:, 1], stepped.done > 0.5
-
-
-def _where_envs(mask, new, old):
-    """new where mask ([n] bool) else old, for one [n, ...] leaf."""
-    return jnp.where(mask.reshape(mask.shape + (1,) * (old.ndim - 1)), new, old)
-
-
-def _restart_finished(stepped, fresh, done, rng):
-    """`stepped` with the envs where `done` replaced by `fresh` (both [n, ...]), the
-    finished episodes' flags and last obs kept for this transition."""
-    pick = functools.partial(_where_envs, done)
-    pipeline = jax.tree.map(pick, fresh.pipeline_state, stepped.pipeline_state)
-    info = dict(stepped.info)
-    for k, v in fresh.info.items():
-        if k in OUTCOME_KEYS or k in ("terminated", "truncated"):
-            continue  # the finished episode's flags stay with this transition
-        info[k] = jax.tree.map(pick, v, stepped.info[k])
-    info["rng"] = pick(fresh.info["rng"], rng)
-    info["final_obs"] = stepped.obs
-    return stepped.replace(pipeline_state=pipeline, obs=pick(fresh.obs, stepped.obs), info=info)
-
-
-def make_reset_pool(world, params, key: jax.Array, size: int):
-    """`size` fresh env states ([size, ...]), each from its own key split from `key`."""
-    return jax.vmap(world.reset, in_axes=(0, None))(jax.random.split(key, size), params)
-
-
-def pooled_autoreset_step(world, state, action, params, pool, used, axis_name=None):
-    """`batched_autoreset_step` whose finished envs restart from `pool` (states made
-    ahead by `make_reset_pool`, [P, ...]) instead of resetting in this step.
-
-    `used` ([] int32) counts the pool's entries taken so far; the envs that finish in
-    this step take the next ones in env order, each entry once. Envs beyond the pool's
-    end reset from their own keys as `batched_autoreset_step` does, in a `lax.cond`
-    that runs only when the pool is short. Returns (state, used)."""
-    stepped, rng, reset_key, done = _step_batch(world, state, action, params)
-    pool_size = pool.obs.shape[0]
-    entry = used + jnp.cumsum(done.astype(jnp.int32)) - 1  # [n]: the pool entry each takes
-    short = done & (entry >= pool_size)
-    taken = jax.tree.map(lambda x: x[jnp.clip(entry, 0, pool_size - 1)], pool)
-
-    def beyond_the_pool(_):
-        fresh = jax.vmap(world.reset, in_axes=(0, None))(reset_key, params)
-        return jax.tree.map(functools.partial(_where_envs, short), fresh, taken)
-
-    fresh = jax.lax.cond(
-        any_across(jnp.any(short), axis_name), beyond_the_pool, lambda _: taken, None
-    )
-    used = used + jnp.sum(done.astype(jnp.int32))
-    return _restart_finished(stepped, fresh, done, rng), used
 
 
 def fuel_term(applied_action: jax.Array, pilot_action: jax.Array) -> jax.Array:
@@ -432,7 +214,7 @@ def fuel_term(applied_action: jax.Array, pilot_action: jax.Array) -> jax.Array:
     return jnp.minimum(0.0, 0.3 * (m_app - m_pil) + 0.03 * (s_app - s_pil))
 
 
-# ----------------------------------------------------------------------------- trainer
+# ----------------------------------------------------------------------------- the spec
 
 
 def _adam(eps: float, max_grad_norm: float | None = None):
@@ -440,59 +222,547 @@ def _adam(eps: float, max_grad_norm: float | None = None):
     return optax.chain(*parts, optax.scale_by_adam(eps=eps))
 
 
-# ----------------------------------------------------------------------------- devices
-#
-# Data parallelism is left to GSPMD: the env-batched arrays are constrained to be split
-# along their env axis over a 1-D mesh ("envs"), everything else (params, optimiser
-# state, keys, counters) to be replicated. XLA then runs each device's envs locally and
-# turns the minibatch means (loss, advantage normalisation, metrics) into all-reduces;
-# the updated params come out identical on every device. With one device no constraint
-# is added at all, so the single-device program is exactly the unsharded one.
+@dataclasses.dataclass(frozen=True, eq=False)
+class TrainSpec:
+    """The static parts of one trainer: what the functions below close over and never
+    change (the world, the pilot, the optimisers, the sizes). Built once by `make_spec`;
+    the pilot's and the world's params are constants of the compiled program."""
 
-ENV_AXIS = "envs"
-# TrainState fields whose leaves lead with the env axis [n_envs, ...]
+    config: TrainConfig
+    world: Any
+    world_params: Any
+    pilot: pilots.Pilot
+    family: str  # the copilot's layout ("lunar", "drone", "affine")
+    optimiser: optax.GradientTransformation  # the copilot's (policy, value) Adam
+    lambda_optimiser: optax.GradientTransformation  # the multiplier's Adam
+    mesh: Any  # jax.sharding.Mesh over the envs, None on one device
+    axis_name: str | None  # the outer vmap of a sweep (rsajax.sweep), None alone
+    n_envs: int
+    n_steps: int  # ppo.rollout_steps
+    batch: int  # n_envs * n_steps transitions per update
+    mb_size: int  # ppo.minibatch_size
+    n_mb: int  # minibatches per epoch
+
+    @property
+    def ppo(self):
+        return self.config.ppo
+
+    @property
+    def lag(self):
+        return self.config.lagrange
+
+
+def make_spec(config: TrainConfig, pilot=None, axis_name: str | None = None) -> TrainSpec:
+    """The `TrainSpec` of a config (its pilot built by rsajax.pilot_factory unless given)."""
+    d = derived(config)
+    world, world_params = make_config_world(config.env)
+    if pilot is None:
+        pilot = pilot_factory.pilot_from_config(config, world_params)
+    return TrainSpec(
+        config=config,
+        world=world,
+        world_params=world_params,
+        pilot=pilot,
+        family=cp.world_family(config.env.name),
+        optimiser=_adam(config.ppo.adam_eps, config.ppo.max_grad_norm),
+        lambda_optimiser=_adam(config.ppo.adam_eps),
+        mesh=env_mesh(config),  # None on one device: no sharding constraints at all
+        axis_name=axis_name,
+        n_envs=config.env.n_envs,
+        n_steps=config.ppo.rollout_steps,
+        batch=d.batch_size,
+        mb_size=config.ppo.minibatch_size,
+        n_mb=d.n_minibatches,
+    )
+
+
+# TrainState fields whose leaves lead with the env axis [n_envs, ...] (split over devices)
 _ENV_BATCHED_FIELDS = ("env_state", "pilot_state", "pilot_action", "episode_return",
                        "episode_cost_return")  # fmt: skip
 
 
-def env_mesh(config: TrainConfig) -> Mesh | None:
-    """The mesh of `config.n_devices` devices (0: all of `jax.devices()`) with the one
-    axis "envs", or None for a single device. Raises ConfigError when more devices are
-    asked for than exist or the envs / minibatches do not split evenly."""
-    from rsajax.config import ConfigError, check_device_split
+def _place_train_state(mesh, ts: TrainState) -> TrainState:
+    """Env-batched fields split over the devices, the rest replicated (rsajax.sharding)."""
+    return sharding.place(mesh, ts, _ENV_BATCHED_FIELDS)
 
-    available = jax.devices()
-    n = config.n_devices or len(available)
-    if n > len(available):
-        raise ConfigError(
-            f"n_devices: {n} requested, {len(available)} available ({available[0].platform})"
+
+def flying_pilot(spec: TrainSpec, hyper: Hyper):
+    """The params of the pilot that flies: a sweep's union pilot flies the member its
+    state names; a single pilot as it is."""
+    return pilots.select_member(spec.pilot, hyper.pilot_index)
+
+
+def lr_factor(spec: TrainSpec, env_steps: jax.Array) -> jax.Array:
+    """[] float32 multiplier of both learning rates after `env_steps` env steps."""
+    n_decays = (env_steps // spec.ppo.lr_decay_every).astype(jnp.float32)
+    return jnp.power(jnp.float32(spec.ppo.lr_decay_factor), n_decays)
+
+
+def current_lambda(spec: TrainSpec, ts: TrainState) -> jax.Array:
+    """[] float32 the multiplier the losses use now."""
+    if spec.lag.method in ("lagrangian", "pid"):  # pid stores lambda's parameter too
+        return losses.lagrange_multiplier(ts.lambda_param)
+    return ts.hyper.lambda_init
+
+
+# ----------------------------------------------------------------------------- init
+
+
+def init_state(spec: TrainSpec, key: jax.Array, hyper: Hyper | None = None) -> TrainState:
+    """A fresh train state; `hyper` (default: the config's) as rsajax.sweep gives it."""
+    world, world_params, pilot, n_envs = spec.world, spec.world_params, spec.pilot, spec.n_envs
+    hyper = hyper_from_config(spec.config) if hyper is None else hyper
+    key, k_cop, k_env, k_pilot_init, k_pilot_act = jax.random.split(key, 5)
+    # always the full layout, gated: runs that do and do not see the goal share a
+    # shape (a sweep vmaps them together); export drops a closed gate's goal rows
+    copilot = cp.init_copilot(
+        k_cop, spec.family, world.observation_size, world.action_size, tuple(spec.ppo.hidden),
+        True, hyper.goal_visible,
+    )  # fmt: skip
+    env_state = make_reset_pool(world, world_params, k_env, n_envs)
+    if spec.config.env.stagger_start:
+        key, k_stagger = jax.random.split(key)
+        elapsed = jax.random.randint(k_stagger, (n_envs,), 0, core.time_limit(world_params))
+        env_state = jax.vmap(core.with_elapsed_steps)(env_state, elapsed)
+    # autoreset_step adds the finished episode's last obs; give the carry that leaf too
+    env_state = env_state.replace(info={**env_state.info, "final_obs": env_state.obs})
+    pilot_state = pilot.init(k_pilot_init, n_envs)
+    pilot_action, pilot_state = pilot.act(
+        flying_pilot(spec, hyper), pilot_state, env_state.obs, k_pilot_act
+    )
+    lambda_param = losses.lagrange_param_init(hyper.lambda_init)
+    zeros = jnp.zeros((n_envs,), jnp.float32)
+    pid_ki = spec.lag.pid_ki if spec.lag.pid_ki > 0 else 1.0
+    ts = TrainState(
+        copilot=copilot,
+        opt_state=spec.optimiser.init({"policy": copilot.policy, "value": copilot.value}),
+        lambda_param=lambda_param,
+        lambda_opt_state=spec.lambda_optimiser.init(lambda_param),
+        pid=losses.pid_init(hyper.lambda_init, pid_ki),
+        env_state=env_state,
+        pilot_state=pilot_state,
+        pilot_action=pilot_action.astype(jnp.float32),
+        episode_return=zeros,
+        episode_cost_return=zeros,
+        key=key,
+        update=jnp.zeros((), jnp.int32),
+        env_steps=jnp.zeros((), jnp.int32),
+        hyper=hyper,
+    )
+    return _place_train_state(spec.mesh, ts)
+
+
+# ----------------------------------------------------------------------------- rollout
+
+
+class _Flight(NamedTuple):
+    """What one rollout's steps share (traced values, fixed over the rollout)."""
+
+    copilot: cp.CopilotParams
+    pilot_params: Any  # the flying pilot's params
+    pool: Any  # fresh env states [P, ...] (env.reset_pool), or None
+    warmup: jax.Array  # [] bool: the residual is exactly 0
+    bootstrap: jax.Array  # [] float32, 1: bootstrap the value through a time-limit end
+
+
+def _autoreset(spec: TrainSpec, pool, pool_used, state, action):
+    """The trainer's world step: every env stepped, the finished ones restarted (from
+    `pool` when env.reset_pool). Returns (state, pool entries used [])."""
+    world, params, axis_name = spec.world, spec.world_params, spec.axis_name
+    if spec.config.env.reset_pool:
+        return pooled_autoreset_step(world, state, action, params, pool, pool_used, axis_name)
+    return batched_autoreset_step(world, state, action, params, axis_name), pool_used
+
+
+def _rollout_step(spec: TrainSpec, flight: _Flight, carry, key):
+    """One step of every env: the pilot's action (computed the step before) plus the
+    copilot's residual, clipped, stepped with auto-reset (rsajax.shared_control.step);
+    the pilot then acts on the new observation. carry = ((env_state, pilot_state,
+    pilot_action [n, act], episode_return [n], episode_cost_return [n]), pool entries
+    used []); returns (carry, Transition)."""
+    (env_state, pilot_state, pilot_action, ep_ret, ep_cost), pool_used = carry
+    pilot, copilot, axis_name = spec.pilot, flight.copilot, spec.axis_name
+    k_res, k_pilot, k_reset, k_trunc = jax.random.split(key, 4)
+    obs = env_state.obs
+    mean, log_std = cp.policy_dist(copilot, obs, pilot_action)
+    drawn = gaussian_sample(k_res, mean, log_std)
+    # warm-up: the mean (0 for the zero head), and exactly 0 whatever the params
+    raw = jnp.where(flight.warmup, jnp.zeros_like(mean), drawn)
+    log_prob = gaussian_log_prob(raw, mean, log_std)
+    value = cp.value(copilot, obs, pilot_action)
+    residual = jnp.clip(raw, -cp.RESIDUAL_LIMIT, cp.RESIDUAL_LIMIT)
+    world_step = functools.partial(_autoreset, spec, flight.pool, pool_used)
+    (stepped, pool_used), applied, _ = shared_control.step(
+        world_step, env_state, pilot_action, residual
+    )
+    env_reward = stepped.reward
+    reward = env_reward
+    if spec.config.env.fuel_term:
+        reward = reward + fuel_term(applied, pilot_action)
+    info = stepped.info
+    terminated, truncated = info["terminated"], info["truncated"]
+    done = stepped.done
+
+    def truncation_values(_):
+        # bootstrap value of the finished episode's last obs, with the pilot's
+        # action there (its state before the reset); the new state is discarded
+        final_obs = info["final_obs"]
+        final_action, _ = pilot.act(flight.pilot_params, pilot_state, final_obs, k_trunc)
+        return cp.value(copilot, final_obs, final_action) * truncated
+
+    # ppo.time_limit "terminal" (bootstrap 0): a time-limit end is treated as a
+    # crash is, nothing follows it (the original code's targets)
+    bootstrap = flight.bootstrap
+    trunc_value = (
+        jax.lax.cond(
+            any_across(jnp.any(truncated * bootstrap > 0.5), axis_name),
+            truncation_values,
+            lambda _: jnp.zeros_like(value),
+            None,
         )
-    check_device_split(config, n)
-    if n == 1:
-        return None
-    return Mesh(np.asarray(available[:n]), (ENV_AXIS,))
+        * bootstrap
+    )
+    pilot_state = pilots.reset_done(pilot, pilot_state, done, k_reset, flight.pilot_params)
+    next_action, pilot_state = pilot.act(flight.pilot_params, pilot_state, stepped.obs, k_pilot)
+    ep_ret = ep_ret + env_reward
+    ep_cost = ep_cost + reward
+    transition = Transition(
+        obs=obs,
+        pilot_action=pilot_action,
+        raw_residual=raw,
+        log_prob=log_prob,
+        value=value,
+        reward=reward,
+        env_reward=env_reward,
+        terminated=terminated,
+        truncated=truncated,
+        truncation_value=trunc_value,
+        ended_return=ep_ret * done,
+        ended_cost_return=ep_cost * done,
+        success=info["success"] * done,
+        crash=info["crash"] * done,
+        residual_norm=losses.safe_norm(residual),
+    )
+    carry = (
+        stepped,
+        pilot_state,
+        next_action.astype(jnp.float32),
+        ep_ret * (1.0 - done),
+        ep_cost * (1.0 - done),
+    )
+    # each device keeps stepping its own envs (and records their transitions)
+    over_envs = sharding.over_envs
+    return (over_envs(spec.mesh, carry), pool_used), over_envs(spec.mesh, transition)
 
 
-def _constrain(mesh: Mesh | None, tree: Any, spec: P) -> Any:
-    if mesh is None:
-        return tree
-    sharding = NamedSharding(mesh, spec)
-    return jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, sharding), tree)
+def rollout(spec: TrainSpec, ts: TrainState, warmup: jax.Array):
+    """One update's collection: `n_steps` steps of every env.
+
+    Returns (train state after it, Transition with leaves [n_steps, n_envs, ...],
+    last_value [n_envs] V of the final observations)."""
+    copilot = ts.copilot
+    if spec.config.env.reset_pool:
+        key, k_roll, k_pool = jax.random.split(ts.key, 3)
+        pool = make_reset_pool(spec.world, spec.world_params, k_pool, spec.config.env.reset_pool)
+    else:
+        key, k_roll = jax.random.split(ts.key)
+        pool = None
+    flight = _Flight(
+        copilot=copilot,
+        pilot_params=flying_pilot(spec, ts.hyper),
+        pool=pool,
+        warmup=warmup,
+        bootstrap=ts.hyper.bootstrap_time_limit,
+    )
+    carry = (ts.env_state, ts.pilot_state, ts.pilot_action, ts.episode_return,
+             ts.episode_cost_return)  # fmt: skip
+    carry, traj = jax.lax.scan(
+        functools.partial(_rollout_step, spec, flight),
+        (carry, jnp.zeros((), jnp.int32)),
+        jax.random.split(k_roll, spec.n_steps),
+    )
+    (env_state, pilot_state, pilot_action, ep_ret, ep_cost), _ = carry
+    last_value = cp.value(copilot, env_state.obs, pilot_action)
+    ts = ts.replace(
+        env_state=env_state,
+        pilot_state=pilot_state,
+        pilot_action=pilot_action,
+        episode_return=ep_ret,
+        episode_cost_return=ep_cost,
+        key=key,
+    )
+    return ts, traj, last_value
 
 
-def _over_envs(mesh: Mesh | None, tree: Any, axis: int = 0) -> Any:
-    """Split every leaf of `tree` along `axis` (its env / batch axis) over the mesh."""
-    return _constrain(mesh, tree, P(*([None] * axis), ENV_AXIS))
+# ----------------------------------------------------------------------------- advantages
 
 
-def _place_train_state(mesh: Mesh | None, ts: TrainState) -> TrainState:
-    """Env-batched fields split over the devices, the rest replicated."""
-    if mesh is None:
-        return ts
-    batched = {f: _over_envs(mesh, getattr(ts, f)) for f in _ENV_BATCHED_FIELDS}
-    rest = _constrain(mesh, ts.replace(**{f: None for f in _ENV_BATCHED_FIELDS}), P())
-    return rest.replace(**batched)
+def training_batch(spec: TrainSpec, traj: Transition, last_value: jax.Array, hyper: Hyper):
+    """The rollout as PPO's data: GAE advantages and value targets (normalised when
+    ppo.normalize_advantages), every field flattened to [batch, ...] (step-major)."""
+    ppo = spec.ppo
+    advantages, targets = losses.gae(
+        traj.reward,
+        traj.value,
+        traj.terminated,
+        traj.truncated,
+        traj.truncation_value,
+        last_value,
+        hyper.gamma,
+        ppo.gae_lambda,
+    )
+    if ppo.normalize_advantages:
+        advantages = losses.normalize_advantages(advantages)
+    flat = lambda x: x.reshape((spec.batch,) + x.shape[2:])  # noqa: E731
+    return {
+        "obs": flat(traj.obs),
+        "pilot_action": flat(traj.pilot_action),
+        "raw_residual": flat(traj.raw_residual),
+        "log_prob": flat(traj.log_prob),
+        "value": flat(traj.value),
+        "advantage": flat(advantages),
+        "target": flat(targets),
+        "reward": flat(traj.reward),
+        "done": flat(jnp.maximum(traj.terminated, traj.truncated)),
+    }
 
+
+# ----------------------------------------------------------------------------- losses
+
+
+def copilot_loss(spec: TrainSpec, nets, mb: dict, lam, hyper: Hyper, goal_gate, key):
+    """The constrained PPO loss of one minibatch (`mb`: `training_batch` fields [mb, ...])
+    for the copilot's nets {"policy", "value"} at multiplier `lam`: (total, aux dict)."""
+    ppo = spec.ppo
+    copilot = cp.CopilotParams(
+        policy=nets["policy"],
+        value=nets["value"],
+        family=spec.family,
+        full_obs=True,
+        action_size=spec.world.action_size,
+        hidden=tuple(ppo.hidden),
+        goal_gate=goal_gate,
+    )
+    mean, log_std = cp.policy_dist(copilot, mb["obs"], mb["pilot_action"])
+    log_prob = gaussian_log_prob(mb["raw_residual"], mean, log_std)
+    surrogate, clip_fraction = losses.ppo_surrogate_loss(
+        log_prob, mb["log_prob"], mb["advantage"], ppo.clip
+    )
+    values = cp.value(copilot, mb["obs"], mb["pilot_action"])
+    if ppo.clip_value_loss:
+        value_loss = losses.clipped_value_loss(values, mb["value"], mb["target"], ppo.clip)
+    else:
+        value_loss = losses.value_loss(values, mb["target"])
+    entropy = jnp.mean(gaussian_entropy(log_std))
+    penalty = losses.residual_penalty(gaussian_sample(key, mean, log_std), ppo.huber_delta)
+    total = losses.constrained_loss(
+        penalty,
+        surrogate,
+        value_loss,
+        entropy,
+        lam,
+        ppo.vf_coef,
+        hyper.ent_coef,
+        hyper.separate_loss > 0.5,
+    )
+    approx_kl = jnp.mean((jnp.exp(log_prob - mb["log_prob"]) - 1.0) - (log_prob - mb["log_prob"]))
+    aux = dict(
+        surrogate_loss=surrogate,
+        value_loss=value_loss,
+        entropy=entropy,
+        penalty=penalty,
+        approx_kl=approx_kl,
+        clip_fraction=clip_fraction,
+    )
+    return total, aux
+
+
+_copilot_grad = jax.value_and_grad(copilot_loss, argnums=1, has_aux=True)
+_lambda_grad = jax.value_and_grad(losses.lagrange_loss)
+
+
+# ----------------------------------------------------------------------------- update
+
+
+class _Step(NamedTuple):
+    """What every minibatch step of one update shares (traced values)."""
+
+    hyper: Hyper
+    goal_gate: jax.Array
+    warmup: jax.Array  # [] bool: the policy does not train
+    lambda_frozen: jax.Array  # [] bool: the multiplier does not move
+    lr: jax.Array  # [] the copilot's learning rate now
+    lambda_lr: jax.Array  # [] the multiplier's
+
+
+def lagrange_step(spec: TrainSpec, step: _Step, lambda_param, lambda_opt_state, mb: dict):
+    """The multiplier's loss on a minibatch and (lagrange.method "lagrangian", not
+    frozen) its Adam step: (lambda_loss [], lambda_param [], lambda_opt_state)."""
+    lambda_loss, lambda_g = _lambda_grad(
+        lambda_param,
+        jnp.sum(mb["reward"]),
+        jnp.sum(mb["done"]),
+        step.hyper.threshold,
+        spec.mb_size,
+    )
+    if spec.lag.method != "lagrangian":
+        return lambda_loss, lambda_param, lambda_opt_state
+    l_updates, new_l_opt = spec.lambda_optimiser.update(lambda_g, lambda_opt_state)
+    new_lambda_param = lambda_param - step.lambda_lr * l_updates
+    frozen = step.lambda_frozen
+    new_lambda_param = jnp.where(frozen, lambda_param, new_lambda_param)
+    new_l_opt = jax.tree.map(
+        lambda new, old: jnp.where(frozen, old, new), new_l_opt, lambda_opt_state
+    )
+    return lambda_loss, new_lambda_param, new_l_opt
+
+
+def _minibatch_step(spec: TrainSpec, step: _Step, carry, xs):
+    """One Adam step of the copilot and one of the multiplier on one minibatch."""
+    nets, opt_state, lambda_param, lambda_opt_state = carry
+    mb, key = xs
+    lam = (
+        losses.lagrange_multiplier(lambda_param)
+        if spec.lag.method != "fixed"
+        else step.hyper.lambda_init
+    )
+    (total, aux), grads = _copilot_grad(spec, nets, mb, lam, step.hyper, step.goal_gate, key)
+    warmup = step.warmup
+    # warm-up trains the value only: the policy's gradient is zeroed before the
+    # clip (so it does not eat the norm budget) and its params kept as they were
+    grads = {
+        "policy": jax.tree.map(lambda g: jnp.where(warmup, 0.0, g), grads["policy"]),
+        "value": grads["value"],
+    }
+    grad_norm = optax.tree.norm(grads)
+    updates, new_opt_state = spec.optimiser.update(grads, opt_state, nets)
+    updates = jax.tree.map(lambda u: -step.lr * u, updates)
+    new_nets = optax.apply_updates(nets, updates)
+    new_nets = {
+        "policy": jax.tree.map(
+            lambda new, old: jnp.where(warmup, old, new), new_nets["policy"], nets["policy"]
+        ),
+        "value": new_nets["value"],
+    }
+    lambda_loss, new_lambda_param, new_l_opt = lagrange_step(
+        spec, step, lambda_param, lambda_opt_state, mb
+    )
+    out = dict(aux, loss=total, lambda_loss=lambda_loss, grad_norm=grad_norm)
+    return (new_nets, new_opt_state, new_lambda_param, new_l_opt), out
+
+
+def _epoch(spec: TrainSpec, step: _Step, data: dict, carry, key):
+    """One pass over the shuffled batch in `n_mb` minibatches."""
+    k_perm, k_mb = jax.random.split(key)
+    perm = jax.random.permutation(k_perm, spec.batch)
+    shape = (spec.n_mb, spec.mb_size)
+    shuffled = jax.tree.map(lambda x: x[perm].reshape(shape + x.shape[1:]), data)
+    # each device takes its share of every minibatch: the gradient of the mean
+    # loss becomes a sum of per-device parts (an all-reduce); the minibatches
+    # themselves hold the same transitions as on one device
+    shuffled = sharding.over_envs(spec.mesh, shuffled, axis=1)
+    return jax.lax.scan(
+        functools.partial(_minibatch_step, spec, step),
+        carry,
+        (shuffled, jax.random.split(k_mb, spec.n_mb)),
+    )
+
+
+def pid_step(spec: TrainSpec, ts: TrainState, data: dict, lambda_param, lambda_frozen):
+    """lagrange.method "pid": the multiplier set by a PID controller on the batch's
+    constraint margin (unless frozen): (pid state, lambda_param [])."""
+    lag = spec.lag
+    margin = losses.constraint_margin(
+        jnp.sum(data["reward"]), jnp.sum(data["done"]), ts.hyper.threshold, spec.batch
+    )
+    new_pid, lam = losses.pid_update(ts.pid, -margin, lag.pid_kp, lag.pid_ki, lag.pid_kd)
+    lam = jnp.maximum(lam, 1e-6)
+    new_param = losses.inverse_softplus(lam)
+    pid = jax.tree.map(lambda new, old: jnp.where(lambda_frozen, old, new), new_pid, ts.pid)
+    return pid, jnp.where(lambda_frozen, lambda_param, new_param)
+
+
+def optimise(spec: TrainSpec, ts: TrainState, data: dict, warmup, lambda_frozen, lr_scale):
+    """`ppo.epochs` epochs of minibatch steps on `data` (`training_batch`), then the PID
+    multiplier if used: (train state, mean of each loss statistic, lr)."""
+    hyper = ts.hyper
+    step = _Step(
+        hyper=hyper,
+        goal_gate=ts.copilot.goal_gate,
+        warmup=warmup,
+        lambda_frozen=lambda_frozen,
+        lr=hyper.lr * lr_scale,
+        lambda_lr=hyper.lambda_lr * lr_scale,
+    )
+    key, k_epochs = jax.random.split(ts.key)
+    nets = {"policy": ts.copilot.policy, "value": ts.copilot.value}
+    carry = (nets, ts.opt_state, ts.lambda_param, ts.lambda_opt_state)
+    carry, stats = jax.lax.scan(
+        functools.partial(_epoch, spec, step, data),
+        carry,
+        jax.random.split(k_epochs, spec.ppo.epochs),
+    )
+    nets, opt_state, lambda_param, lambda_opt_state = carry
+    pid = ts.pid
+    if spec.lag.method == "pid":
+        pid, lambda_param = pid_step(spec, ts, data, lambda_param, lambda_frozen)
+    ts = ts.replace(
+        copilot=ts.copilot.replace(policy=nets["policy"], value=nets["value"]),
+        opt_state=opt_state,
+        lambda_param=lambda_param,
+        lambda_opt_state=lambda_opt_state,
+        pid=pid,
+        key=key,
+    )
+    return ts, jax.tree.map(jnp.mean, stats), step.lr
+
+
+def update(spec: TrainSpec, ts: TrainState, _=None):
+    """One update: rollout, advantages, epochs of minibatch steps, the multiplier.
+    Returns (train state, metrics dict of [] values, METRIC_NAMES)."""
+    steps_before = ts.env_steps
+    warmup = steps_before < spec.ppo.warmup_steps
+    lambda_frozen = steps_before < spec.lag.start_step
+    lr_scale = lr_factor(spec, steps_before)
+    ts, traj, last_value = rollout(spec, ts, warmup)
+    data = training_batch(spec, traj, last_value, ts.hyper)
+    ts, stats, lr = optimise(spec, ts, data, warmup, lambda_frozen, lr_scale)
+    ts = ts.replace(update=ts.update + 1, env_steps=ts.env_steps + spec.batch)
+    done = jnp.maximum(traj.terminated, traj.truncated)
+    episodes = jnp.sum(done)
+    per_episode = lambda x: jnp.sum(x) / jnp.maximum(episodes, 1.0)  # noqa: E731
+    metrics = dict(
+        stats,
+        update=ts.update,
+        env_steps=ts.env_steps,
+        episodes=episodes,
+        episode_return=per_episode(traj.ended_return),
+        constraint_return=per_episode(traj.ended_cost_return),
+        constraint_margin=losses.constraint_margin(
+            jnp.sum(traj.reward), episodes, ts.hyper.threshold, spec.batch
+        ),
+        success_rate=per_episode(traj.success),
+        crash_rate=per_episode(traj.crash),
+        residual_norm=jnp.mean(traj.residual_norm),
+        **{"lambda": current_lambda(spec, ts)},
+        lr=lr,
+        warmup=warmup.astype(jnp.float32),
+        lambda_frozen=lambda_frozen.astype(jnp.float32),
+    )
+    return ts, {k: metrics[k] for k in METRIC_NAMES}
+
+
+def _placed_update(spec: TrainSpec, ts: TrainState, _):
+    ts, metrics = update(spec, _place_train_state(spec.mesh, ts))
+    return _place_train_state(spec.mesh, ts), metrics
+
+
+def run_updates(spec: TrainSpec, ts: TrainState, n_updates: int):
+    """`n_updates` (static) updates scanned: (train state, metrics of [n_updates])."""
+    return jax.lax.scan(functools.partial(_placed_update, spec), ts, None, length=n_updates)
+
+
+# ----------------------------------------------------------------------------- trainer
 
 _TRAINERS: dict = {}
 
@@ -506,388 +776,17 @@ def make_trainer(config: TrainConfig, pilot=None, axis_name: str | None = None) 
     outer vmap a sweep runs `run_updates` under (rsajax.sweep), so that the rollout's
     conditional work is skipped for all members at once."""
     if pilot is not None or axis_name is not None:
-        return _build_trainer(config, pilot, axis_name)
-    core = dataclasses.replace(config, total_steps=1, log=LogConfig())
-    if core not in _TRAINERS:
-        _TRAINERS[core] = _build_trainer(core, None)
-    return _TRAINERS[core]._replace(n_updates=derived(config).n_updates)
+        return _bind(make_spec(config, pilot, axis_name))
+    key = dataclasses.replace(config, total_steps=1, log=LogConfig())
+    if key not in _TRAINERS:
+        _TRAINERS[key] = _bind(make_spec(key))
+    return _TRAINERS[key]._replace(n_updates=derived(config).n_updates)
 
 
-def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> Trainer:
-    d = derived(config)
-    ppo, lag, env_cfg = config.ppo, config.lagrange, config.env
-    n_envs, n_steps = env_cfg.n_envs, ppo.rollout_steps
-    batch, mb_size, n_mb = d.batch_size, ppo.minibatch_size, d.n_minibatches
-    world, world_params = make_config_world(env_cfg)
-    family = cp.world_family(env_cfg.name)
-    if pilot is None:
-        pilot = make_pilot(config, world, world_params)
-    obs_size, act_size = world.observation_size, world.action_size
-    mesh = env_mesh(config)  # None on one device: no sharding constraints at all
-    optimiser = _adam(ppo.adam_eps, ppo.max_grad_norm)
-    lambda_optimiser = _adam(ppo.adam_eps)
-
-    def v_step(state, action):
-        return batched_autoreset_step(world, state, action, world_params, axis_name)
-
-    def lr_factor(env_steps):
-        n_decays = (env_steps // ppo.lr_decay_every).astype(jnp.float32)
-        return jnp.power(jnp.float32(ppo.lr_decay_factor), n_decays)
-
-    def pilot_params(hyper: Hyper):
-        # a sweep's union pilot flies the member its state names; one pilot as it is
-        return pilots.select_member(pilot, hyper.pilot_index)
-
-    def init(key: jax.Array, hyper: Hyper | None = None) -> TrainState:
-        """A fresh train state; `hyper` (default: the config's) as rsajax.sweep gives it."""
-        hyper = hyper_from_config(config) if hyper is None else hyper
-        key, k_cop, k_env, k_pilot_init, k_pilot_act = jax.random.split(key, 5)
-        # always the full layout, gated: runs that do and do not see the goal share a
-        # shape (a sweep vmaps them together); export drops a closed gate's goal rows
-        copilot = cp.init_copilot(
-            k_cop, family, obs_size, act_size, tuple(ppo.hidden), True, hyper.goal_visible
-        )
-        env_state = make_reset_pool(world, world_params, k_env, n_envs)
-        if env_cfg.stagger_start:
-            key, k_stagger = jax.random.split(key)
-            elapsed = jax.random.randint(k_stagger, (n_envs,), 0, core.time_limit(world_params))
-            env_state = jax.vmap(core.with_elapsed_steps)(env_state, elapsed)
-        # autoreset_step adds the finished episode's last obs; give the carry that leaf too
-        env_state = env_state.replace(info={**env_state.info, "final_obs": env_state.obs})
-        pilot_state = pilot.init(k_pilot_init, n_envs)
-        pilot_action, pilot_state = pilot.act(
-            pilot_params(hyper), pilot_state, env_state.obs, k_pilot_act
-        )
-        lambda_param = losses.lagrange_param_init(hyper.lambda_init)
-        zeros = jnp.zeros((n_envs,), jnp.float32)
-        ts = TrainState(
-            copilot=copilot,
-            opt_state=optimiser.init({"policy": copilot.policy, "value": copilot.value}),
-            lambda_param=lambda_param,
-            lambda_opt_state=lambda_optimiser.init(lambda_param),
-            pid=losses.pid_init(hyper.lambda_init, lag.pid_ki if lag.pid_ki > 0 else 1.0),
-            env_state=env_state,
-            pilot_state=pilot_state,
-            pilot_action=pilot_action.astype(jnp.float32),
-            episode_return=zeros,
-            episode_cost_return=zeros,
-            key=key,
-            update=jnp.zeros((), jnp.int32),
-            env_steps=jnp.zeros((), jnp.int32),
-            hyper=hyper,
-        )
-        return _place_train_state(mesh, ts)
-
-    def current_lambda(ts: TrainState) -> jax.Array:
-        if lag.method in ("lagrangian", "pid"):  # pid stores lambda's parameter too
-            return losses.lagrange_multiplier(ts.lambda_param)
-        return ts.hyper.lambda_init
-
-    # ---------------------------------------------------------------- rollout
-
-    def rollout(ts: TrainState, warmup: jax.Array):
-        copilot = ts.copilot
-        flying_pilot = pilot_params(ts.hyper)
-        if env_cfg.reset_pool:
-            key, k_roll, k_pool = jax.random.split(ts.key, 3)
-            pool = make_reset_pool(world, world_params, k_pool, env_cfg.reset_pool)
-        else:
-            key, k_roll = jax.random.split(ts.key)
-
-        def one_step(carry, key):
-            (env_state, pilot_state, pilot_action, ep_ret, ep_cost), pool_used = carry
-            k_res, k_pilot, k_reset, k_trunc = jax.random.split(key, 4)
-            obs = env_state.obs
-            mean, log_std = cp.policy_dist(copilot, obs, pilot_action)
-            drawn = gaussian_sample(k_res, mean, log_std)
-            # warm-up: the mean (0 for the zero head), and exactly 0 whatever the params
-            raw = jnp.where(warmup, jnp.zeros_like(mean), drawn)
-            log_prob = gaussian_log_prob(raw, mean, log_std)
-            value = cp.value(copilot, obs, pilot_action)
-            residual = jnp.clip(raw, -cp.RESIDUAL_LIMIT, cp.RESIDUAL_LIMIT)
-            applied = cp.apply_residual(pilot_action, residual)
-            if env_cfg.reset_pool:
-                stepped, pool_used = pooled_autoreset_step(
-                    world, env_state, applied, world_params, pool, pool_used, axis_name
-                )
-            else:
-                stepped = v_step(env_state, applied)
-            env_reward = stepped.reward
-            reward = env_reward
-            if env_cfg.fuel_term:
-                reward = reward + fuel_term(applied, pilot_action)
-            info = stepped.info
-            terminated, truncated = info["terminated"], info["truncated"]
-            done = stepped.done
-
-            def truncation_values(_):
-                # bootstrap value of the finished episode's last obs, with the pilot's
-                # action there (its state before the reset); the new state is discarded
-                final_obs = info["final_obs"]
-                final_action, _ = pilot.act(flying_pilot, pilot_state, final_obs, k_trunc)
-                return cp.value(copilot, final_obs, final_action) * truncated
-
-            # ppo.time_limit "terminal" (bootstrap 0): a time-limit end is treated as a
-            # crash is, nothing follows it (the original code's targets)
-            bootstrap = ts.hyper.bootstrap_time_limit
-            trunc_value = (
-                jax.lax.cond(
-                    any_across(jnp.any(truncated * bootstrap > 0.5), axis_name),
-                    truncation_values,
-                    lambda _: jnp.zeros_like(value),
-                    None,
-                )
-                * bootstrap
-            )
-            pilot_state = pilots.reset_done(pilot, pilot_state, done, k_reset, flying_pilot)
-            next_action, pilot_state = pilot.act(flying_pilot, pilot_state, stepped.obs, k_pilot)
-            ep_ret = ep_ret + env_reward
-            ep_cost = ep_cost + reward
-            transition = Transition(
-                obs=obs,
-                pilot_action=pilot_action,
-                raw_residual=raw,
-                log_prob=log_prob,
-                value=value,
-                reward=reward,
-                env_reward=env_reward,
-                terminated=terminated,
-                truncated=truncated,
-                truncation_value=trunc_value,
-                ended_return=ep_ret * done,
-                ended_cost_return=ep_cost * done,
-                success=info["success"] * done,
-                crash=info["crash"] * done,
-                residual_norm=losses.safe_norm(residual),
-            )
-            carry = (
-                stepped,
-                pilot_state,
-                next_action.astype(jnp.float32),
-                ep_ret * (1.0 - done),
-                ep_cost * (1.0 - done),
-            )
-            # each device keeps stepping its own envs (and records their transitions)
-            return (_over_envs(mesh, carry), pool_used), _over_envs(mesh, transition)
-
-        carry = (ts.env_state, ts.pilot_state, ts.pilot_action, ts.episode_return,
-                 ts.episode_cost_return)  # fmt: skip
-        carry, traj = jax.lax.scan(
-            one_step, (carry, jnp.zeros((), jnp.int32)), jax.random.split(k_roll, n_steps)
-        )
-        (env_state, pilot_state, pilot_action, ep_ret, ep_cost), _ = carry
-        last_value = cp.value(copilot, env_state.obs, pilot_action)
-        ts = ts.replace(
-            env_state=env_state,
-            pilot_state=pilot_state,
-            pilot_action=pilot_action,
-            episode_return=ep_ret,
-            episode_cost_return=ep_cost,
-            key=key,
-        )
-        return ts, traj, last_value
-
-    # ---------------------------------------------------------------- losses
-
-    def copilot_loss(nets, mb, lam, hyper, goal_gate, key):
-        copilot = cp.CopilotParams(
-            policy=nets["policy"],
-            value=nets["value"],
-            family=family,
-            full_obs=True,
-            action_size=act_size,
-            hidden=tuple(ppo.hidden),
-            goal_gate=goal_gate,
-        )
-        mean, log_std = cp.policy_dist(copilot, mb["obs"], mb["pilot_action"])
-        log_prob = gaussian_log_prob(mb["raw_residual"], mean, log_std)
-        surrogate, clip_fraction = losses.ppo_surrogate_loss(
-            log_prob, mb["log_prob"], mb["advantage"], ppo.clip
-        )
-        values = cp.value(copilot, mb["obs"], mb["pilot_action"])
-        if ppo.clip_value_loss:
-            value_loss = losses.clipped_value_loss(values, mb["value"], mb["target"], ppo.clip)
-        else:
-            value_loss = losses.value_loss(values, mb["target"])
-        entropy = jnp.mean(gaussian_entropy(log_std))
-        penalty = losses.residual_penalty(gaussian_sample(key, mean, log_std), ppo.huber_delta)
-        total = losses.constrained_loss(
-            penalty,
-            surrogate,
-            value_loss,
-            entropy,
-            lam,
-            ppo.vf_coef,
-            hyper.ent_coef,
-            hyper.separate_loss > 0.5,
-        )
-        approx_kl = jnp.mean(
-            (jnp.exp(log_prob - mb["log_prob"]) - 1.0) - (log_prob - mb["log_prob"])
-        )
-        aux = dict(
-            surrogate_loss=surrogate,
-            value_loss=value_loss,
-            entropy=entropy,
-            penalty=penalty,
-            approx_kl=approx_kl,
-            clip_fraction=clip_fraction,
-        )
-        return total, aux
-
-    copilot_grad = jax.value_and_grad(copilot_loss, has_aux=True)
-    lambda_grad = jax.value_and_grad(losses.lagrange_loss)
-
-    def optimise(ts: TrainState, traj: Transition, last_value, warmup, lambda_frozen, lr_scale):
-        advantages, targets = losses.gae(
-            traj.reward,
-            traj.value,
-            traj.terminated,
-            traj.truncated,
-            traj.truncation_value,
-            last_value,
-            ts.hyper.gamma,
-            ppo.gae_lambda,
-        )
-        if ppo.normalize_advantages:
-            advantages = losses.normalize_advantages(advantages)
-        flat = lambda x: x.reshape((batch,) + x.shape[2:])  # noqa: E731
-        data = {
-            "obs": flat(traj.obs),
-            "pilot_action": flat(traj.pilot_action),
-            "raw_residual": flat(traj.raw_residual),
-            "log_prob": flat(traj.log_prob),
-            "value": flat(traj.value),
-            "advantage": flat(advantages),
-            "target": flat(targets),
-            "reward": flat(traj.reward),
-            "done": flat(jnp.maximum(traj.terminated, traj.truncated)),
-        }
-        hyper = ts.hyper
-        goal_gate = ts.copilot.goal_gate
-        lr = hyper.lr * lr_scale
-        lambda_lr = hyper.lambda_lr * lr_scale
-
-        def minibatch_step(carry, xs):
-            nets, opt_state, lambda_param, lambda_opt_state = carry
-            mb, key = xs
-            lam = (
-                losses.lagrange_multiplier(lambda_param)
-                if lag.method != "fixed"
-                else hyper.lambda_init
-            )
-            (total, aux), grads = copilot_grad(nets, mb, lam, hyper, goal_gate, key)
-            # warm-up trains the value only: the policy's gradient is zeroed before the
-            # clip (so it does not eat the norm budget) and its params kept as they were
-            grads = {
-                "policy": jax.tree.map(lambda g: jnp.where(warmup, 0.0, g), grads["policy"]),
-                "value": grads["value"],
-            }
-            grad_norm = optax.tree.norm(grads)
-            updates, new_opt_state = optimiser.update(grads, opt_state, nets)
-            updates = jax.tree.map(lambda u: -lr * u, updates)
-            new_nets = optax.apply_updates(nets, updates)
-            new_nets = {
-                "policy": jax.tree.map(
-                    lambda new, old: jnp.where(warmup, old, new), new_nets["policy"], nets["policy"]
-                ),
-                "value": new_nets["value"],
-            }
-            lambda_loss, lambda_g = lambda_grad(
-                lambda_param,
-                jnp.sum(mb["reward"]),
-                jnp.sum(mb["done"]),
-                hyper.threshold,
-                mb_size,
-            )
-            if lag.method == "lagrangian":
-                l_updates, new_l_opt = lambda_optimiser.update(lambda_g, lambda_opt_state)
-                new_lambda_param = lambda_param - lambda_lr * l_updates
-                frozen = lambda_frozen
-                new_lambda_param = jnp.where(frozen, lambda_param, new_lambda_param)
-                new_l_opt = jax.tree.map(
-                    lambda new, old: jnp.where(frozen, old, new), new_l_opt, lambda_opt_state
-                )
-            else:
-                new_lambda_param, new_l_opt = lambda_param, lambda_opt_state
-            out = dict(aux, loss=total, lambda_loss=lambda_loss, grad_norm=grad_norm)
-            return (new_nets, new_opt_state, new_lambda_param, new_l_opt), out
-
-        def epoch(carry, key):
-            k_perm, k_mb = jax.random.split(key)
-            perm = jax.random.permutation(k_perm, batch)
-            shuffled = jax.tree.map(lambda x: x[perm].reshape((n_mb, mb_size) + x.shape[1:]), data)
-            # each device takes its share of every minibatch: the gradient of the mean
-            # loss becomes a sum of per-device parts (an all-reduce); the minibatches
-            # themselves hold the same transitions as on one device
-            shuffled = _over_envs(mesh, shuffled, axis=1)
-            return jax.lax.scan(minibatch_step, carry, (shuffled, jax.random.split(k_mb, n_mb)))
-
-        key, k_epochs = jax.random.split(ts.key)
-        nets = {"policy": ts.copilot.policy, "value": ts.copilot.value}
-        carry = (nets, ts.opt_state, ts.lambda_param, ts.lambda_opt_state)
-        carry, stats = jax.lax.scan(epoch, carry, jax.random.split(k_epochs, ppo.epochs))
-        nets, opt_state, lambda_param, lambda_opt_state = carry
-        pid = ts.pid
-        if lag.method == "pid":
-            margin = losses.constraint_margin(
-                jnp.sum(data["reward"]), jnp.sum(data["done"]), hyper.threshold, batch
-            )
-            new_pid, lam = losses.pid_update(pid, -margin, lag.pid_kp, lag.pid_ki, lag.pid_kd)
-            lam = jnp.maximum(lam, 1e-6)
-            new_param = losses.inverse_softplus(lam)
-            pid = jax.tree.map(lambda new, old: jnp.where(lambda_frozen, old, new), new_pid, pid)
-            lambda_param = jnp.where(lambda_frozen, lambda_param, new_param)
-        ts = ts.replace(
-            copilot=ts.copilot.replace(policy=nets["policy"], value=nets["value"]),
-            opt_state=opt_state,
-            lambda_param=lambda_param,
-            lambda_opt_state=lambda_opt_state,
-            pid=pid,
-            key=key,
-        )
-        return ts, jax.tree.map(jnp.mean, stats), lr
-
-    # ---------------------------------------------------------------- one update
-
-    def update(ts: TrainState, _):
-        steps_before = ts.env_steps
-        warmup = steps_before < ppo.warmup_steps
-        lambda_frozen = steps_before < lag.start_step
-        lr_scale = lr_factor(steps_before)
-        ts, traj, last_value = rollout(ts, warmup)
-        ts, stats, lr = optimise(ts, traj, last_value, warmup, lambda_frozen, lr_scale)
-        ts = ts.replace(update=ts.update + 1, env_steps=ts.env_steps + batch)
-        done = jnp.maximum(traj.terminated, traj.truncated)
-        episodes = jnp.sum(done)
-        per_episode = lambda x: jnp.sum(x) / jnp.maximum(episodes, 1.0)  # noqa: E731
-        metrics = dict(
-            stats,
-            update=ts.update,
-            env_steps=ts.env_steps,
-            episodes=episodes,
-            episode_return=per_episode(traj.ended_return),
-            constraint_return=per_episode(traj.ended_cost_return),
-            constraint_margin=losses.constraint_margin(
-                jnp.sum(traj.reward), episodes, ts.hyper.threshold, batch
-            ),
-            success_rate=per_episode(traj.success),
-            crash_rate=per_episode(traj.crash),
-            residual_norm=jnp.mean(traj.residual_norm),
-            **{"lambda": current_lambda(ts)},
-            lr=lr,
-            warmup=warmup.astype(jnp.float32),
-            lambda_frozen=lambda_frozen.astype(jnp.float32),
-        )
-        return ts, {k: metrics[k] for k in METRIC_NAMES}
-
-    def placed_update(ts: TrainState, _):
-        ts, metrics = update(_place_train_state(mesh, ts), None)
-        return _place_train_state(mesh, ts), metrics
-
-    def run_updates(ts: TrainState, n_updates: int):
-        return jax.lax.scan(placed_update, ts, None, length=n_updates)
-
-    jitted = jax.jit(run_updates, static_argnums=1)
+def _bind(spec: TrainSpec) -> Trainer:
+    """The functions above with `spec` bound, `init` and `run_chunk` jitted."""
+    bound_run = functools.partial(run_updates, spec)
+    jitted = jax.jit(bound_run, static_argnums=1)
 
     def run_chunk(ts: TrainState, n_updates: int):
         if int(n_updates) < 1:
@@ -895,14 +794,15 @@ def _build_trainer(config: TrainConfig, pilot, axis_name: str | None = None) -> 
         return jitted(ts, int(n_updates))
 
     return Trainer(
-        init=jax.jit(init),
+        init=jax.jit(functools.partial(init_state, spec)),
         run_chunk=run_chunk,
-        run_updates=run_updates,
-        n_updates=d.n_updates,
-        world=world,
-        world_params=world_params,
-        pilot=pilot,
-        rollout=rollout,
+        run_updates=bound_run,
+        n_updates=derived(spec.config).n_updates,
+        world=spec.world,
+        world_params=spec.world_params,
+        pilot=spec.pilot,
+        rollout=functools.partial(rollout, spec),
+        spec=spec,
     )
 
 
