@@ -254,9 +254,9 @@ def record_cli(out: Path, lunar: bool) -> None:
 
 def record_eval_api(out: Path) -> None:
     import jax
-    from rsajax.envs import make
 
     from rsajax import evaluate
+    from rsajax.envs import make
 
     world, params = make("lunar_lander")
     pilot = evaluate.load_pilot("laggy", "lunar_lander", release_dir=RELEASE)
@@ -270,10 +270,10 @@ def record_eval_api(out: Path) -> None:
 
 def record_play(out: Path) -> None:
     import jax
-    from rsajax.envs import make
 
     from rsajax import copilot as cp
     from rsajax import evaluate, play
+    from rsajax.envs import make
 
     world, params = make("affine")
     copilot_params = cp.init_copilot(jax.random.PRNGKey(0), "affine", 7, 2, (16, 16), True, 1.0)

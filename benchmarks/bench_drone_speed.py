@@ -40,6 +40,7 @@ def _scan_length(n_envs: int) -> int:
 def measure_one(sim: str, n_envs: int, repeats: int) -> dict:
     """Compile once, time `repeats` calls; runs in the child process."""
     import jax
+
     from rsajax.envs import autoreset_step, drone
     from rsajax.envs.drone_reference import reference_world
 

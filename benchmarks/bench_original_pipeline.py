@@ -179,6 +179,7 @@ class Original:
 
     def __init__(self, config, pilot_tree, backend: str):
         import gymnasium as gym
+
         from rsajax.envs import lunar
 
         self.cfg = config

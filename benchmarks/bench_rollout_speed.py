@@ -37,10 +37,10 @@ def make_rollout(config, pilot=None):
     no step is dead code): the sums of reward, value and log-probability."""
     import jax
     import jax.numpy as jnp
-    from rsajax.envs import core
 
     from rsajax import copilot as cp
     from rsajax import crppo, losses, pilot_factory, pilots
+    from rsajax.envs import core
     from rsajax.networks import gaussian_log_prob, gaussian_sample
 
     world, params = crppo.make_config_world(config.env)  # as the trainer steps it

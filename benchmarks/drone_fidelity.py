@@ -34,11 +34,11 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from rsajax.envs import drone
-from rsajax.envs.drone_reference import reference_world
 
 from rsajax import pilots as pilot_lib
 from rsajax.copilot import apply_residual, copilot_act, load_released
+from rsajax.envs import drone
+from rsajax.envs.drone_reference import reference_world
 
 RELEASE = Path(__file__).resolve().parents[2] / "shared" / "rsa_release"
 

@@ -57,10 +57,10 @@ def parts(
     import jax
     import jax.numpy as jnp
     import numpy as np
-    from rsajax.envs import make
-    from rsajax.envs.lunar import engine_powers
 
     from rsajax import evaluate as ev
+    from rsajax.envs import make
+    from rsajax.envs.lunar import engine_powers
 
     world, params = make("lunar_lander_general")
     pilot = ev.load_pilot(pilot_kind, "lunar_lander", release_dir=release)

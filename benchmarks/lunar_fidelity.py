@@ -24,9 +24,9 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from rsajax.envs import lunar
 
 from rsajax import pilots as pilots_mod
+from rsajax.envs import lunar
 
 RELEASE = Path(__file__).resolve().parents[2] / "shared" / "rsa_release"
 

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+
 from rsajax.envs import lunar
 from rsajax.envs import lunar_physics as physics
 

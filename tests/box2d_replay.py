@@ -15,6 +15,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+
 from rsajax.envs import lunar
 
 TRACES = Path(__file__).resolve().parents[2] / "shared" / "box2d_traces" / "traces.npz"

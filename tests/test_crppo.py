@@ -7,11 +7,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from rsajax.envs import core
 
 from rsajax import config as C
 from rsajax import copilot as cp
 from rsajax import crppo, pilot_factory
+from rsajax.envs import core
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from tiny_affine import TINY_AFFINE  # noqa: E402

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+
 from rsajax.envs import drone
 
 G = 9.80665  # spec

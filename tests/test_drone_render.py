@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+
 from rsajax.envs import drone
 from rsajax.envs import render_drone as rd
 

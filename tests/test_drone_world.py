@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+
 from rsajax.envs import autoreset_step, drone, make
 
 REACHER = drone.DRONE_REACHER

@@ -7,11 +7,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from rsajax.envs import make
 
 from rsajax import copilot as cp
 from rsajax import evaluate as ev
 from rsajax import pilot_factory, pilots
+from rsajax.envs import make
 
 
 def _constant_residual_copilot(key, residual, full_obs):

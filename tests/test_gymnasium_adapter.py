@@ -11,6 +11,7 @@ gymnasium = pytest.importorskip("gymnasium")
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 from gymnasium.utils.env_checker import check_env  # noqa: E402
+
 from rsajax.envs import gymnasium_adapter as ga  # noqa: E402
 from rsajax.envs import make as make_world  # noqa: E402
 from rsajax.envs.lunar import LunarParams  # noqa: E402

@@ -15,6 +15,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 import lunar_fidelity  # noqa: E402
+
 from rsajax.envs import lunar  # noqa: E402
 
 

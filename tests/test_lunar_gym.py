@@ -16,6 +16,7 @@ pytest.importorskip("Box2D")
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+
 from rsajax.envs import lunar  # noqa: E402
 
 ENV_ID = "LunarLanderContinuous-v3"

@@ -18,6 +18,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import box2d_replay as replay  # noqa: E402
+
 from rsajax.envs import lunar  # noqa: E402
 
 if not replay.TRACES.exists():

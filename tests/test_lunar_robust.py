@@ -17,6 +17,7 @@ import pytest
 hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
+
 from rsajax.envs import autoreset_step, lunar  # noqa: E402
 
 N_ENVS, N_STEPS = 4, 60

@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+
 from rsajax.envs import autoreset_step, lunar, make
 
 W, H = 20.0, 400.0 / 30.0

@@ -19,11 +19,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from rsajax.envs import affine
 
 from rsajax import checkpoint as ckpt
 from rsajax import config as C
 from rsajax import crppo, train
+from rsajax.envs import affine
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from tiny_affine import TINY_AFFINE  # noqa: E402

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from rsajax.envs import render_lunar as rl
 
 SCALE = 30.0

@@ -22,11 +22,11 @@ from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
-from rsajax.envs import make
 
 from rsajax import evaluate as ev
 from rsajax import pilots as pl
 from rsajax import stats
+from rsajax.envs import make
 from rsajax.interop.rsa import load_drone_expert
 from rsajax.networks import GaussianPolicy, gaussian_sample
 
