@@ -38,22 +38,10 @@ sys.path.insert(0, str(ROOT))  # this checkout's rsajax, not another editable in
 RELEASE = (ROOT.parent / "shared" / "rsa_release").resolve()  # one path from any checkout
 TIME_KEYS = {"wall_s", "seconds", "compile_s", "elapsed_s", "steps_per_s", "took_s"}
 
-TINY_AFFINE = [
-    "env.name=affine",
-    "env.fuel_term=false",
-    "env.n_envs=4",
-    "pilot.kind=noisy",
-    "ppo.rollout_steps=16",
-    "ppo.minibatch_size=32",
-    "ppo.epochs=2",
-    "ppo.hidden=[32, 32]",
-    "ppo.warmup_steps=128",
-    "lagrange.start_step=192",
-    "lagrange.threshold=100",
-    "lagrange.lr=0.05",
-    "log.updates_per_chunk=1",
-    "total_steps=320",
-]
+sys.path.insert(0, str(ROOT / "tests"))
+from tiny_affine import TINY_AFFINE as _TESTS_TINY_AFFINE  # noqa: E402  the tests' setup
+
+TINY_AFFINE = [*_TESTS_TINY_AFFINE, "total_steps=320"]
 AFFINE_VARIANTS = {
     "default": [],
     "reset_pool": ["env.reset_pool=8", "env.stagger_start=true"],

@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import re
 import types
 import typing
@@ -26,6 +27,7 @@ import yaml
 
 __all__ = [
     "ConfigError",
+    "write_text_atomically",
     "EnvConfig",
     "PilotConfig",
     "CopilotConfig",
@@ -509,8 +511,16 @@ def save(config: TrainConfig, path: str | Path) -> None:
         text = yaml.safe_dump(data, sort_keys=False)
     else:
         text = json.dumps(data, indent=2) + "\n"
-    # temp file + rename: a kill mid-write never leaves a cut-short config behind
-    tmp = path.with_name(f".{path.name}.tmp")
+    write_text_atomically(path, text)
+
+
+def write_text_atomically(path: str | Path, text: str) -> None:
+    """Write `text` to `path` through a temp file and a rename, so that a kill mid-write
+    never leaves a cut-short file behind (the old file, if any, stays until the rename).
+    The temp name carries the process id: processes writing the same file (a sweep split
+    over processes) never share a temp file."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         tmp.write_text(text)
         tmp.replace(path)

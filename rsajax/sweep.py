@@ -273,8 +273,8 @@ def run_sweep(
             (folder / train_lib.BEST_COPILOT_FILE).unlink(missing_ok=True)
         config_lib.save(config, folder / "config.yaml")
     # every process of a split sweep writes the same file: the whole sweep's record
-    _write_atomically(run_dir / SWEEP_FILE, yaml.safe_dump(_sweep_record(sweep, all_runs),
-                                                           sort_keys=False))  # fmt: skip
+    sweep_yaml = yaml.safe_dump(_sweep_record(sweep, all_runs), sort_keys=False)
+    config_lib.write_text_atomically(run_dir / SWEEP_FILE, sweep_yaml)
 
     writers = [None] * len(runs)
     if first.log.tensorboard:
@@ -359,17 +359,6 @@ def run_sweep(
             file=out,
         )
     return state, exit_code
-
-
-def _write_atomically(path: Path, text: str) -> None:
-    import os
-
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_text(text)
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def is_sweep_folder(path: str | Path) -> bool:

@@ -183,10 +183,9 @@ def keep_if_best(run_dir: Path, config, state, metrics: dict, best: dict | None)
         extra={"selected": "best_feasible", "best_feasible": candidate},
         replace=True,
     )
-    best_path = run_dir / BEST_FEASIBLE_FILE
-    tmp = best_path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(candidate, indent=1) + "\n")
-    tmp.replace(best_path)
+    config_lib.write_text_atomically(
+        run_dir / BEST_FEASIBLE_FILE, json.dumps(candidate, indent=1) + "\n"
+    )
     return candidate
 
 
