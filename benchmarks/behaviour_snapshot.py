@@ -8,14 +8,14 @@ number of every record must match exactly (the command says which differ and by 
 otherwise). Recorded, each with fixed seeds:
 
 - pilots.json: the first actions of every pilot the config can name (crppo.make_pilot) and
-  every pilot evaluation can load (evaluate.load_pilot), on fixed observations;
+  every pilot evaluation can load (sources.load_pilot), on fixed observations;
 - train_*.json: the metrics of a few updates and a digest of the final train state, for
   variants of the tests' tiny affine setup (in process) and for the CLI
   (python -m rsajax.train) on the affine setup and the lunar paper preset at tiny size;
 - sweep.json: the metrics of a two-run sweep (python -m rsajax.sweep);
 - eval_*.json: per-episode outcomes of evaluate() and the CLI's summary on the lander
   with the release's pilots and copilot;
-- play.json: a few steps of play.Stepper with a copilot.
+- play.json: a few steps of play_loop.Stepper with a copilot.
 
 Wall-clock fields (wall_s, seconds, took...) are dropped. Needs the paper's release in
 ../shared/rsa_release for the lunar records (--no-lunar skips them).
@@ -102,7 +102,8 @@ def record_pilots(out: Path, lunar: bool) -> None:
     import jax.numpy as jnp
 
     from rsajax import config as C
-    from rsajax import crppo, evaluate
+    from rsajax.evaluation import sources
+    from rsajax.training import crppo
 
     def roll(pilot, obs_size, n=3, steps=6):
         obs = jax.random.normal(jax.random.PRNGKey(7), (steps, n, obs_size), jnp.float32)
@@ -112,7 +113,7 @@ def record_pilots(out: Path, lunar: bool) -> None:
             a, state = pilot.act(pilot.params, state, obs[t], jax.random.PRNGKey(10 + t))
             actions.append(np.asarray(a).tolist())
         done = jnp.asarray([True, False, True][:n])
-        from rsajax import pilots as P
+        from rsajax.pilots import surrogates as P
 
         state = P.reset_done(pilot, state, done, jax.random.PRNGKey(99))
         a, _ = pilot.act(pilot.params, state, obs[0], jax.random.PRNGKey(100))
@@ -164,7 +165,7 @@ def record_pilots(out: Path, lunar: bool) -> None:
         if hasattr(crppo, "make_pilot"):  # before issue 22's pilot factory
             pilot = crppo.make_pilot(config, world, params)
         else:
-            from rsajax.pilot_factory import pilot_from_config
+            from rsajax.pilots.factory import pilot_from_config
 
             pilot = pilot_from_config(config, params)
         records[f"config:{name}"] = roll(pilot, sizes[name.split("_")[0]])
@@ -172,10 +173,10 @@ def record_pilots(out: Path, lunar: bool) -> None:
     loads += [("drone_reacher", k) for k in ("expert", "noisy", "imitation")]
     if lunar:
         for world_name, kind in loads:
-            pilot = evaluate.load_pilot(kind, world_name, release_dir=RELEASE)
+            pilot = sources.load_pilot(kind, world_name, release_dir=RELEASE)
             records[f"load:{world_name}:{kind}"] = roll(pilot, sizes[world_name.split("_")[0]])
     expert_file = ROOT / "models" / "experts" / "lunar_lander.npz"
-    pilot = evaluate.load_pilot("laggy", "lunar_lander", expert_file)
+    pilot = sources.load_pilot("laggy", "lunar_lander", expert_file)
     records["load:lunar_lander:laggy:project_file"] = roll(pilot, 31)
     _write(out, "pilots.json", records)
 
@@ -184,7 +185,7 @@ def record_training(out: Path) -> None:
     import jax
 
     from rsajax import config as C
-    from rsajax import crppo
+    from rsajax.training import crppo
 
     for name, extra in AFFINE_VARIANTS.items():
         config = C.load(None, TINY_AFFINE + extra)
@@ -243,13 +244,13 @@ def record_cli(out: Path, lunar: bool) -> None:
 def record_eval_api(out: Path) -> None:
     import jax
 
-    from rsajax import evaluate
     from rsajax.envs import make
+    from rsajax.evaluation import rollout, sources
 
     world, params = make("lunar_lander")
-    pilot = evaluate.load_pilot("laggy", "lunar_lander", release_dir=RELEASE)
-    copilot = evaluate.load_copilot_source("release", "lunar_lander", release_dir=RELEASE)
-    result = evaluate.evaluate(
+    pilot = sources.load_pilot("laggy", "lunar_lander", release_dir=RELEASE)
+    copilot = sources.load_copilot_source("release", "lunar_lander", release_dir=RELEASE)
+    result = rollout.evaluate(
         world, params, pilot, copilot, 5, jax.random.PRNGKey(4), 120, record_actions=True
     )
     payload = {k: np.asarray(getattr(result, k)).tolist() for k in EVAL_FIELDS}
@@ -259,16 +260,17 @@ def record_eval_api(out: Path) -> None:
 def record_play(out: Path) -> None:
     import jax
 
-    from rsajax import copilot as cp
-    from rsajax import evaluate, play
     from rsajax.envs import make
+    from rsajax.evaluation import rollout
+    from rsajax.human import play_loop
+    from rsajax.models import copilot as cp
 
     world, params = make("affine")
     copilot_params = cp.init_copilot(jax.random.PRNGKey(0), "affine", 7, 2, (16, 16), True, 1.0)
-    copilot = evaluate.Copilot(copilot_params, cp.copilot_act, "random")
+    copilot = rollout.Copilot(copilot_params, cp.copilot_act, "random")
     rows = []
     for gain in (1.0, 0.0):
-        stepper = play.Stepper("affine", copilot, 3, world=world, params=params)
+        stepper = play_loop.Stepper("affine", copilot, 3, world=world, params=params)
         stepper.residual_gain = gain
         stepper.reset()
         for t in range(8):

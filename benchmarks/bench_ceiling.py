@@ -69,8 +69,9 @@ def _networks(config, pilot=None):
     """(world, pilot, a freshly initialised copilot, family) of a training config."""
     import jax
 
-    from rsajax import copilot as cp
-    from rsajax import crppo, pilot_factory
+    from rsajax.models import copilot as cp
+    from rsajax.pilots import factory as pilot_factory
+    from rsajax.training import crppo
 
     world, params = crppo.make_config_world(config.env)
     if pilot is None:
@@ -88,7 +89,7 @@ def _networks(config, pilot=None):
 
 def hand_flops(config, pilot=None) -> dict:
     """Dense-layer FLOPs per env step of training, from the layer sizes."""
-    from rsajax import copilot as cp
+    from rsajax.models import copilot as cp
 
     world, pilot, copilot, family = _networks(config, pilot)
     policy_fwd = 2 * _kernel_macs(copilot.policy)
@@ -114,7 +115,7 @@ def xla_flops(config, pilot=None) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from rsajax import copilot as cp
+    from rsajax.models import copilot as cp
 
     world, pilot, copilot, family = _networks(config, pilot)
     n, mb = config.env.n_envs, config.ppo.minibatch_size

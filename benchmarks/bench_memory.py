@@ -42,7 +42,7 @@ def child(path: str, n_envs: int, overrides: list[str], run: bool) -> dict:
     import jax
     from bench_train_speed import bench_config
 
-    from rsajax import crppo
+    from rsajax.training import crppo
 
     config = bench_config(path, n_envs, overrides)
     trainer = crppo.make_trainer(config)

@@ -8,14 +8,14 @@ step the three networks run in torch on the CPU on the batch of envs:
     sides), made noisy as the preset's surrogate (p_noise);
   - the copilot's `GaussianPolicy` 32 -> 128 -> 128 -> (2, 2) and `ValueNet`
     32 -> 128 -> 128 -> 1 on concat(normalised obs without the pad entry, pilot action)
-    (rsajax.copilot; the 8 gymnasium observations are padded to the lander's 31);
+    (rsajax.models.copilot; the 8 gymnasium observations are padded to the lander's 31);
 then GAE in numpy and the same constrained PPO update in torch: `epochs` passes over
 `batch / minibatch` shuffled minibatches of clipped surrogate + clipped value loss +
 entropy + Huber penalty of a residual draw, combined with softplus(lambda), global
-grad-norm clip, Adam; lambda's own Adam step per minibatch (rsajax.losses, crppo).
+grad-norm clip, Adam; lambda's own Adam step per minibatch (rsajax.training.losses, crppo).
 
 Ours: the lunar preset (configs/lunar_default.yaml) with the same pilot network,
-through `rsajax.crppo.make_trainer` (training) and bench_rollout_speed (rollout only),
+through `rsajax.training.crppo.make_trainer` (training) and bench_rollout_speed (rollout only),
 at the same env count, rollout length, minibatch size and epochs, plus any extra env
 counts in `--ours-n-envs`.
 
@@ -57,10 +57,10 @@ def pilot_params(release: Path):
 
     ckpts = sorted((release / "lunar_lander_agent" / "ckpts").glob("*.pt"))
     if ckpts:
-        from rsajax.interop.rsa import load_lunar_expert
+        from rsajax.io.release import load_lunar_expert
 
         return load_lunar_expert(ckpts[-1]), str(ckpts[-1])
-    from rsajax.networks import TanhPolicy
+    from rsajax.models.networks import TanhPolicy
 
     params = TanhPolicy(2, (256, 256)).init(jax.random.PRNGKey(0), jnp.zeros((1, 9)))
     return params, "random init (no release found)"
@@ -420,7 +420,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     from rsajax import config as config_lib
-    from rsajax import pilots
+    from rsajax.pilots import surrogates as pilots
 
     overrides = []
     if args.rollout_steps is not None:

@@ -4,7 +4,7 @@ One rollout step is what the trainer does between updates: the copilot's policy 
 value nets on (normalised obs, pilot action), a Gaussian draw of the residual, the
 world's batched auto-reset step, the reward (with the lunar fuel term), the truncation
 bootstrap value where an episode was cut, the pilot's reset and its next action. The
-step here is written from `rsajax.crppo`'s rollout (which is a closure inside the
+step here is written from `rsajax.training.crppo`'s rollout (which is a closure inside the
 trainer and not importable); tests/test_benchmarks.py checks that it yields the
 trainer's own rollout values.
 
@@ -38,10 +38,12 @@ def make_rollout(config, pilot=None):
     import jax
     import jax.numpy as jnp
 
-    from rsajax import copilot as cp
-    from rsajax import crppo, losses, pilot_factory, pilots
     from rsajax.envs import core
-    from rsajax.networks import gaussian_log_prob, gaussian_sample
+    from rsajax.models import copilot as cp
+    from rsajax.models.networks import gaussian_log_prob, gaussian_sample
+    from rsajax.pilots import factory as pilot_factory
+    from rsajax.pilots import surrogates as pilots
+    from rsajax.training import crppo, losses
 
     world, params = crppo.make_config_world(config.env)  # as the trainer steps it
     family = cp.world_family(config.env.name)

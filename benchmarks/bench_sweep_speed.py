@@ -8,8 +8,8 @@ For the sweep file (`rsajax.sweep`; default configs/sweep_lunar_3x3.yaml, the pa
 three lunar copilots x three seeds), it compiles ahead of time and times (medians of
 `--repeats` calls after a warm-up call) one chunk of `--updates` updates of
 
-- the whole sweep vmapped (`rsajax.sweep.make_sweep_trainer`), and
-- each distinct member preset alone (`rsajax.crppo.make_trainer`, its first seed; only
+- the whole sweep vmapped (`rsajax.training.sweep.make_sweep_trainer`), and
+- each distinct member preset alone (`rsajax.training.crppo.make_trainer`, its first seed; only
   the first `--alone` presets when given, where compiling each is costly),
 
 and reports env steps/s summed over runs, and the ratio sweep / alone (mean of the
@@ -50,7 +50,8 @@ def main(argv=None) -> int:
     import jax
 
     from rsajax import config as config_lib
-    from rsajax import crppo, sweep
+    from rsajax.training import crppo
+    from rsajax.training import sweep as sweep_lib
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--config", default=SWEEP, help=f"sweep file (default {SWEEP})")
@@ -70,7 +71,7 @@ def main(argv=None) -> int:
     batch = config_lib.derived(runs[0][1]).batch_size
     steps_one = args.updates * batch
 
-    trainer = sweep.make_sweep_trainer(runs)
+    trainer = sweep_lib.make_sweep_trainer(runs)
     state = benchlib.block(trainer.init(trainer.keys()))
     swept = _time_chunk(trainer.run_updates, state, args.updates, args.repeats)
     swept_rate = steps_one * len(runs) / swept["median_s"]

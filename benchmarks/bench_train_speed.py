@@ -5,7 +5,7 @@
         --n-envs 8,32 --updates 2 --json out.json [--set ppo.rollout_steps=128 ...]
 
 For every config (`--config`, comma-separated or repeated; default the lunar and drone
-presets) and env count, it builds the trainer (`rsajax.crppo.make_trainer`), compiles a
+presets) and env count, it builds the trainer (`rsajax.training.crppo.make_trainer`), compiles a
 chunk of `--updates` updates ahead of time (`jax.jit(...).lower(...).compile()`, the
 compile time reported apart), runs it once to warm up and then `--repeats` times from
 the state it reached, and reports steps/s = updates * n_envs * rollout_steps / median
@@ -53,8 +53,8 @@ def prepare(config, updates: int, pilot=None):
     two programs can be timed in alternation (benchlib.interleaved_times)."""
     import jax
 
-    from rsajax import crppo
     from rsajax.config import derived
+    from rsajax.training import crppo
 
     d = derived(config)
     start = time.perf_counter()

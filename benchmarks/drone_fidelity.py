@@ -35,10 +35,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rsajax import pilots as pilot_lib
-from rsajax.copilot import apply_residual, copilot_act, load_released
 from rsajax.envs import drone
 from rsajax.envs.drone_reference import reference_world
+from rsajax.models.copilot import apply_residual, copilot_act, load_released
+from rsajax.pilots import surrogates as pilot_lib
 
 RELEASE = Path(__file__).resolve().parents[2] / "shared" / "rsa_release"
 

@@ -29,25 +29,25 @@ import benchlib
 
 
 def _pilot(spec: str, world_name: str, release: str):
-    from rsajax import evaluate as ev
+    from rsajax.evaluation import sources
 
     spec, _, model = spec.partition("@")
     kind, _, people = spec.partition(":")
     include = [p for p in people.split("+") if p] or None
-    return ev.load_pilot(kind, world_name, model or None, release_dir=release, include=include)
+    return sources.load_pilot(kind, world_name, model or None, release_dir=release, include=include)
 
 
 def _copilot(spec: str, world_name: str, release: str):
-    from rsajax import evaluate as ev
+    from rsajax.evaluation import sources
 
     if spec == "none":
         return None, "none"
-    loaded = ev.load_copilot_source(spec, world_name, release_dir=release)
+    loaded = sources.load_copilot_source(spec, world_name, release_dir=release)
     return loaded.params, spec
 
 
 def main(argv=None) -> int:
-    from rsajax import evaluate as ev
+    from rsajax.evaluation import rollout, sources
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--env", default="lunar_lander")
@@ -57,21 +57,21 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=2026, help="evaluation seed (pick nothing by it)")
     ap.add_argument("--max-steps", type=int, default=1000)
     ap.add_argument("--pairs-per-call", type=int, default=256)
-    ap.add_argument("--release", default=str(ev.DEFAULT_RELEASE))
+    ap.add_argument("--release", default=str(sources.DEFAULT_RELEASE))
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
 
     import jax
 
-    from rsajax import stats
     from rsajax.envs import make
+    from rsajax.evaluation import stats
 
     world, params = make(args.env)
     pilot_specs = [p.strip() for p in args.pilots.split(",") if p.strip()]
     try:
         pilots = [_pilot(s, args.env, args.release) for s in pilot_specs]
         loaded = [_copilot(s, args.env, args.release) for s in args.copilots]
-    except ev.EvaluationError as error:
+    except rollout.EvaluationError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     copilots = [c for c, _ in loaded]
@@ -82,7 +82,7 @@ def main(argv=None) -> int:
     keys = []
     for p, _ in pairs:
         kind = pilot_specs[p].partition("@")[0].partition(":")[0]
-        key = ev.pilot_key(args.seed, kind)
+        key = sources.pilot_key(args.seed, kind)
         if ":" in pilot_specs[p] or "@" in pilot_specs[p]:
             key = jax.random.fold_in(key, 1 + p)
         keys.append(key)
@@ -91,7 +91,7 @@ def main(argv=None) -> int:
     for lo in range(0, len(pairs), args.pairs_per_call):
         chunk = pairs[lo : lo + args.pairs_per_call]
         t0 = time.perf_counter()
-        results = ev.evaluate_many(
+        results = rollout.evaluate_many(
             world,
             params,
             pilots,

@@ -58,19 +58,19 @@ def parts(
     import jax.numpy as jnp
     import numpy as np
 
-    from rsajax import evaluate as ev
     from rsajax.envs import make
     from rsajax.envs.lunar import engine_powers
+    from rsajax.evaluation import rollout, sources
 
     world, params = make("lunar_lander_general")
-    pilot = ev.load_pilot(pilot_kind, "lunar_lander", release_dir=release)
-    copilot = ev.load_copilot_source(copilot_source, "lunar_lander", release_dir=release)
+    pilot = sources.load_pilot(pilot_kind, "lunar_lander", release_dir=release)
+    copilot = sources.load_copilot_source(copilot_source, "lunar_lander", release_dir=release)
 
     def record(states):
         return states.obs[:, 6:8], states.reward  # the legs' ground contact, R_general
 
     start = time.perf_counter()
-    r = ev.evaluate(
+    r = rollout.evaluate(
         world, params, pilot, copilot, episodes, jax.random.PRNGKey(seed),
         record=record, record_actions=True,
     )  # fmt: skip

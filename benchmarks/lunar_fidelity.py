@@ -25,8 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rsajax import pilots as pilots_mod
 from rsajax.envs import lunar
+from rsajax.pilots import surrogates as pilots_mod
 
 RELEASE = Path(__file__).resolve().parents[2] / "shared" / "rsa_release"
 
@@ -43,7 +43,7 @@ PAPER = {
 
 def load_models(release: Path = RELEASE):
     """(expert pilot, imitation pilot, laggy, noisy, copilot params) from the release."""
-    from rsajax import copilot as copilot_mod
+    from rsajax.models import copilot as copilot_mod
 
     expert = pilots_mod.release_lunar_expert(
         release / "lunar_lander_agent" / "ckpts" / "001000000.pt"
@@ -63,7 +63,7 @@ def load_models(release: Path = RELEASE):
 
 def make_fly(pilot, copilot_params, n_episodes, params, world=lunar.LUNAR_LANDER):
     """A jitted function key -> per-episode (success, crash, timeout, return, length)."""
-    from rsajax import copilot as copilot_mod
+    from rsajax.models import copilot as copilot_mod
 
     max_steps = int(params.max_steps)
 

@@ -1,5 +1,5 @@
 # Brax PPO settings for the Drone Reacher expert (python -m rsajax.experts train
-# --env drone_reacher); fields: rsajax.experts.ExpertConfig, unknown keys are errors.
+# --env drone_reacher); fields: rsajax.pilots.expert_training.ExpertConfig, unknown keys are errors.
 # Sized for a GPU: 262,144 env steps per update (2048 envs x 32 steps x 4 unrolls),
 # 32 minibatches x 4 passes = 128 gradient steps per update.
 env: drone_reacher

@@ -1,5 +1,5 @@
 # Brax PPO settings for the Lunar Lander expert (python -m rsajax.experts train
-# --env lunar_lander); fields: rsajax.experts.ExpertConfig, unknown keys are errors.
+# --env lunar_lander); fields: rsajax.pilots.expert_training.ExpertConfig, unknown keys are errors.
 # Sized for a GPU: 262,144 env steps per update (2048 envs x 32 steps x 4 unrolls),
 # 32 minibatches x 4 passes = 128 gradient steps per update.
 env: lunar_lander

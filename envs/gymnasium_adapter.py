@@ -15,7 +15,7 @@ The world is the pure JAX one of `rsajax.envs.make(name)`: `reset` and `step` ar
 jitted once per world and process (all instances of a world share the compiled code),
 and every call moves one small pytree to the host. This is the path for gymnasium and
 Stable-Baselines3 users; training at speed keeps thousands of envs on the device
-instead (rsajax.crppo). See docs/gymnasium.md.
+instead (rsajax.training.crppo). See docs/gymnasium.md.
 
 Seeding: `reset(seed=s)` seeds gymnasium's `np_random`, which draws a base JAX key
 [2] uint32; episode k after that seeding starts from `fold_in(base, k)`, so each reset

@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import re
 import types
 import typing
@@ -25,9 +24,14 @@ from typing import Any
 
 import yaml
 
+from rsajax.envs import names as world_names  # light: the registry imports no world
+from rsajax.io.atomic import write_atomically
+
+# the checkout this package runs from: configs/, models/ and ../shared/ (the paper's release)
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
 __all__ = [
     "ConfigError",
-    "write_text_atomically",
     "EnvConfig",
     "PilotConfig",
     "CopilotConfig",
@@ -95,7 +99,7 @@ class EnvConfig:
 
 @dataclasses.dataclass(frozen=True)
 class PilotConfig:
-    """The surrogate pilot the copilot is trained with (see rsajax/pilots.py)."""
+    """The surrogate pilot the copilot is trained with (see rsajax/pilots/surrogates.py)."""
 
     kind: str = "noisy"
     """Surrogate: "expert", "laggy", "noisy", "imitation", or "zero" (always acts 0)."""
@@ -105,7 +109,7 @@ class PilotConfig:
     shipped in models/experts/: lunar_lander.npz, drone_reacher.npz), "scripted" (a
     hand-written controller, lunar only) or "file" (the model named by `model`).
     "project" and "scripted" need no files beside the repository. The pilots are built
-    by rsajax.pilot_factory, as `python -m rsajax.evaluate` builds them."""
+    by rsajax.pilots.factory, as `python -m rsajax.evaluate` builds them."""
     model: str = ""
     """Source "file" only: the expert's model file or folder (a release .pt, a converted
     .npz or a project expert .npz from `python -m rsajax.experts`; a folder: its newest
@@ -287,7 +291,7 @@ class TrainConfig:
 
 
 # Keys in which the members of one sweep may differ: the trainer reads them from the
-# train state (rsajax.crppo.Hyper) or the pilot union (any pilot.* key: each distinct
+# train state (rsajax.training.crppo.Hyper) or the pilot union (any pilot.* key: each distinct
 # pilot section is a member of the union), so one compile serves all members.
 SWEEPABLE_KEYS = (
     "seed",
@@ -511,21 +515,7 @@ def save(config: TrainConfig, path: str | Path) -> None:
         text = yaml.safe_dump(data, sort_keys=False)
     else:
         text = json.dumps(data, indent=2) + "\n"
-    write_text_atomically(path, text)
-
-
-def write_text_atomically(path: str | Path, text: str) -> None:
-    """Write `text` to `path` through a temp file and a rename, so that a kill mid-write
-    never leaves a cut-short file behind (the old file, if any, stays until the rename).
-    The temp name carries the process id: processes writing the same file (a sweep split
-    over processes) never share a temp file."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_text(text)
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    write_atomically(path, text)
 
 
 # ----------------------------------------------------------------------------- validation
@@ -584,7 +574,6 @@ def validate(config: TrainConfig) -> None:
         check_device_split(c, c.n_devices)
 
     e = c.env
-    from rsajax.envs import names as world_names  # light: the registry imports no world
 
     _require(
         e.name in world_names(), "env.name", f"unknown world {e.name!r}; known: {world_names()}"

@@ -1,4 +1,4 @@
-"""rsajax.bc: the demonstrations format, the BC trainer against a known linear-Gaussian
+"""rsajax.pilots.bc: the demonstrations format, the BC trainer against a known linear-Gaussian
 policy, BC models as an imitation pilot, and the synthetic demonstrators' handicaps."""
 
 from __future__ import annotations
@@ -11,9 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rsajax import bc, pilots
-from rsajax.interop.rsa import load_bc_pilot
-from rsajax.networks import GaussianPolicy, TanhPolicy
+from rsajax.io.release import load_bc_pilot
+from rsajax.models.networks import GaussianPolicy, TanhPolicy
+from rsajax.pilots import bc
+from rsajax.pilots import surrogates as pilots
 
 
 def episode(t=20, world="lunar", seed=0):

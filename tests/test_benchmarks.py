@@ -101,7 +101,7 @@ def test_rollout_matches_the_trainers(tmp_path):
     import bench_rollout_speed
 
     from rsajax import config as config_lib
-    from rsajax import crppo
+    from rsajax.training import crppo
 
     sets = TINY_AFFINE + ["env.name=affine", "env.n_envs=4", "ppo.warmup_steps=0"]
     config = config_lib.load(REPO / "configs" / "affine_test.yaml", sets)

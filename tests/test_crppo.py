@@ -1,4 +1,4 @@
-"""rsajax.crppo and rsajax.copilot on the affine world at tiny sizes."""
+"""rsajax.training.crppo and rsajax.models.copilot on the affine world at tiny sizes."""
 
 import sys
 from pathlib import Path
@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from rsajax import config as C
-from rsajax import copilot as cp
-from rsajax import crppo, pilot_factory
 from rsajax.envs import core
+from rsajax.models import copilot as cp
+from rsajax.pilots import factory as pilot_factory
+from rsajax.training import crppo
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from tiny_affine import TINY_AFFINE  # noqa: E402

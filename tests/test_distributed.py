@@ -1,4 +1,4 @@
-"""One run over two processes (rsajax.distributed: JAX's multi-controller runtime, gloo on
+"""One run over two processes (rsajax.training.distributed: JAX's multi-controller runtime, gloo on
 CPU): the same result as one process, one writer, a dead process named, and a resume.
 
 Slow: every test starts processes that compile the tiny affine trainer themselves.
@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from rsajax import train
-from rsajax.checkpoint_io import load_model
+from rsajax.io.model_files import load_model
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from tiny_affine import TINY_AFFINE  # noqa: E402

@@ -14,7 +14,7 @@ from brax.envs.base import State
 from flax import struct
 
 from rsajax import evaluate as ev
-from rsajax import stats
+from rsajax.evaluation import report, rollout, sources, stats
 
 SHARED = Path(__file__).parents[2] / "shared"
 RELEASE = SHARED / "rsa_release"
@@ -110,7 +110,7 @@ def _constant_copilot(residual=(0.3, 0.4)):
     def act(params, obs, pilot_action, key, deterministic):
         return jnp.broadcast_to(params, pilot_action.shape)
 
-    return ev.Copilot(params=jnp.asarray(residual, jnp.float32), act=act, name="constant")
+    return rollout.Copilot(params=jnp.asarray(residual, jnp.float32), act=act, name="constant")
 
 
 def _reference_outcomes(world, params, n, key):
@@ -125,7 +125,7 @@ def test_masking_stops_statistics_at_the_done_step():
     params = world.default_params()
     key = jax.random.PRNGKey(3)
     n = 64
-    result = ev.evaluate(world, params, _constant_pilot(), _constant_copilot(), n, key, 20)
+    result = rollout.evaluate(world, params, _constant_pilot(), _constant_copilot(), n, key, 20)
     length, code = _reference_outcomes(world, params, n, key)
     np.testing.assert_array_equal(result.length, length.astype(np.int32))
     np.testing.assert_allclose(result.goal_return, length)  # reward 1 per step, no leak
@@ -150,7 +150,7 @@ def test_max_steps_cut_counts_as_unfinished_timeout():
     params = world.default_params()
     key = jax.random.PRNGKey(5)
     n = 64
-    result = ev.evaluate(world, params, _constant_pilot(), None, n, key, 5)
+    result = rollout.evaluate(world, params, _constant_pilot(), None, n, key, 5)
     length, code = _reference_outcomes(world, params, n, key)
     cut = length > 5
     assert cut.any() and (~cut).any()
@@ -164,7 +164,7 @@ def test_max_steps_cut_counts_as_unfinished_timeout():
 def test_record_freezes_after_the_end():
     world = _ScriptedWorld()
     params = world.default_params()
-    result = ev.evaluate(
+    result = rollout.evaluate(
         world,
         params,
         _constant_pilot(),
@@ -188,9 +188,9 @@ def test_nan_actions_are_refused_after_the_rollout():
     def act(params, obs, pilot_action, key, deterministic):
         return jnp.full(pilot_action.shape, jnp.nan)
 
-    copilot = ev.Copilot(params=(), act=act, name="nan-copilot")
-    with pytest.raises(ev.EvaluationError, match="non-finite.*nan-copilot"):
-        ev.evaluate(
+    copilot = rollout.Copilot(params=(), act=act, name="nan-copilot")
+    with pytest.raises(rollout.EvaluationError, match="non-finite.*nan-copilot"):
+        rollout.evaluate(
             world, world.default_params(), _constant_pilot(), copilot, 4, jax.random.PRNGKey(0), 5
         )
 
@@ -201,20 +201,22 @@ def test_mismatched_copilot_is_refused_before_compiling():
     def act(params, obs, pilot_action, key, deterministic):
         return obs @ params  # [n, 3] @ [5, 2] cannot work
 
-    copilot = ev.Copilot(params=jnp.zeros((5, 2)), act=act, name="wrong", source="/x/model.pt")
-    with pytest.raises(ev.EvaluationError, match=r"copilot 'wrong' \(/x/model.pt\)"):
-        ev.evaluate(
+    copilot = rollout.Copilot(params=jnp.zeros((5, 2)), act=act, name="wrong", source="/x/model.pt")
+    with pytest.raises(rollout.EvaluationError, match=r"copilot 'wrong' \(/x/model.pt\)"):
+        rollout.evaluate(
             world, world.default_params(), _constant_pilot(), copilot, 4, jax.random.PRNGKey(0), 5
         )
     wrong_action = _constant_pilot(action=(0.1, 0.2, 0.3))
-    with pytest.raises(ev.EvaluationError, match="pilot .constant.: gives actions of shape"):
-        ev.evaluate(world, world.default_params(), wrong_action, None, 4, jax.random.PRNGKey(0), 5)
+    with pytest.raises(rollout.EvaluationError, match="pilot .constant.: gives actions of shape"):
+        rollout.evaluate(
+            world, world.default_params(), wrong_action, None, 4, jax.random.PRNGKey(0), 5
+        )
 
 
 def test_bad_sizes_refused():
     world = _ScriptedWorld()
-    with pytest.raises(ev.EvaluationError, match="n_episodes"):
-        ev.evaluate(
+    with pytest.raises(rollout.EvaluationError, match="n_episodes"):
+        rollout.evaluate(
             world, world.default_params(), _constant_pilot(), None, 0, jax.random.PRNGKey(0)
         )
 
@@ -301,13 +303,13 @@ def test_cli_holdout_names_unknown_people(capsys):
 def test_bc_model_files_include_exclude():
     _need_release()
     folder = RELEASE / "behavioral_cloning_agents_lunar"
-    every = ev.bc_model_files(folder)
+    every = sources.bc_model_files(folder)
     assert list(every) == [f"bc{i}" for i in range(6)]
-    assert list(ev.bc_model_files(folder, include=["bc1", "bc4"])) == ["bc1", "bc4"]
-    kept = ev.bc_model_files(folder, exclude=["bc0", "bc1"])
+    assert list(sources.bc_model_files(folder, include=["bc1", "bc4"])) == ["bc1", "bc4"]
+    kept = sources.bc_model_files(folder, exclude=["bc0", "bc1"])
     assert list(kept) == ["bc2", "bc3", "bc4", "bc5"]
-    with pytest.raises(ev.EvaluationError, match="leave no model"):
-        ev.bc_model_files(folder, include=["bc1"], exclude=["bc1"])
+    with pytest.raises(rollout.EvaluationError, match="leave no model"):
+        sources.bc_model_files(folder, include=["bc1"], exclude=["bc1"])
 
 
 def test_find_run_by_name(tmp_path):
@@ -317,13 +319,13 @@ def test_find_run_by_name(tmp_path):
     assert ev._find_run(tmp_path, "noisy", "lunar_lander") == tmp_path / "lunar_noisy_seed1"
     assert ev._find_run(tmp_path, "imitation", "lunar_lander") == tmp_path / "drone_imitation"
     (tmp_path / "lunar_noisy_seed2").mkdir()
-    with pytest.raises(ev.EvaluationError, match="several runs match 'noisy'"):
+    with pytest.raises(rollout.EvaluationError, match="several runs match 'noisy'"):
         ev._find_run(tmp_path, "noisy", "lunar_lander")
 
 
 def test_matrix_markdown_puts_paper_beside_ours():
     summary = stats.summarize(
-        ev.EvalResult(
+        rollout.EvalResult(
             success=np.array([1, 0, 0, 1], bool),
             crash=np.array([0, 1, 1, 0], bool),
             timeout=np.zeros(4, bool),
@@ -334,7 +336,7 @@ def test_matrix_markdown_puts_paper_beside_ours():
             applied_change_norm=np.zeros(4),
         )
     )
-    text = ev.matrix_markdown("lunar_lander", {"none": {"laggy": summary}}, ["laggy"], 12.0)
+    text = report.matrix_markdown("lunar_lander", {"none": {"laggy": summary}}, ["laggy"], 12.0)
     assert "| none | 0.500 [" in text and "| 0.389 |" in text  # ours, then the paper's
     assert "| 0.567 |" in text and "| 86 |" in text
     assert "took 12 s" in text
@@ -343,11 +345,11 @@ def test_matrix_markdown_puts_paper_beside_ours():
 def test_paper_variant_is_scored_against_its_world_table():
     # drone_reacher_paper (the reference's Coriolis quirk) reproduces Table II, so its
     # matrix puts Table II beside it; worlds without a table stay without one.
-    assert ev.paper_world("drone_reacher_paper") == "drone_reacher"
-    assert ev.paper_world("drone_reacher") == "drone_reacher"
-    assert ev.paper_world("drone_stabilizer_paper") == "drone_stabilizer_paper"
+    assert report.paper_world("drone_reacher_paper") == "drone_reacher"
+    assert report.paper_world("drone_reacher") == "drone_reacher"
+    assert report.paper_world("drone_stabilizer_paper") == "drone_stabilizer_paper"
     summary = stats.summarize(
-        ev.EvalResult(
+        rollout.EvalResult(
             success=np.array([1, 0], bool),
             crash=np.array([0, 1], bool),
             timeout=np.zeros(2, bool),
@@ -358,7 +360,9 @@ def test_paper_variant_is_scored_against_its_world_table():
             applied_change_norm=np.zeros(2),
         )
     )
-    text = ev.matrix_markdown("drone_reacher_paper", {"none": {"noisy": summary}}, ["noisy"], 1.0)
+    text = report.matrix_markdown(
+        "drone_reacher_paper", {"none": {"noisy": summary}}, ["noisy"], 1.0
+    )
     assert "| 0.772 |" in text and "| 0.212 |" in text  # Table II's none / noisy cell
     assert "compare rates only" in text
 
@@ -366,15 +370,17 @@ def test_paper_variant_is_scored_against_its_world_table():
 def test_unions_share_one_compile_and_pick_members():
     world = _ScriptedWorld()
     params = world.default_params()
-    pilots = ev.PilotUnion([_constant_pilot((0.9, 0.0)), _constant_pilot((-0.5, 0.5))])
-    copilots = ev.CopilotUnion([None, _constant_copilot((0.3, 0.4))])
+    pilots = rollout.PilotUnion([_constant_pilot((0.9, 0.0)), _constant_pilot((-0.5, 0.5))])
+    copilots = rollout.CopilotUnion([None, _constant_copilot((0.3, 0.4))])
     key = jax.random.PRNGKey(1)
-    before = len(ev._COMPILED)
+    before = len(rollout._COMPILED)
     out = {}
     for i in range(2):
         for j in range(2):
-            out[i, j] = ev.evaluate(world, params, pilots.select(i), copilots.select(j), 8, key, 20)
-    assert len(ev._COMPILED) == before + 1
+            out[i, j] = rollout.evaluate(
+                world, params, pilots.select(i), copilots.select(j), 8, key, 20
+            )
+    assert len(rollout._COMPILED) == before + 1
     np.testing.assert_allclose(out[0, 0].residual_norm, 0.0)
     np.testing.assert_allclose(out[0, 1].residual_norm, 0.5, rtol=1e-6)
     # pilot 1 = (-0.5, 0.5) + (0.3, 0.4) = (-0.2, 0.9): no clipping, change = the residual.
@@ -432,7 +438,7 @@ def _synthetic_lunar_result(n=3, steps=6):
     trajectory = np.stack([0.1 * t, 1.0 - 0.1 * t], axis=-1)[None].repeat(n, axis=0)
     alive = np.ones((n, steps), bool)
     alive[0, 3:] = False  # episode 0 ended after 3 steps
-    return ev.EvalResult(
+    return rollout.EvalResult(
         success=np.array([True, False, False]),
         crash=np.array([False, True, False]),
         timeout=np.array([False, False, True]),
@@ -448,7 +454,7 @@ def _synthetic_lunar_result(n=3, steps=6):
 
 
 def test_lunar_tracks_map_observations_to_metres():
-    from rsajax import plots
+    from rsajax.evaluation import plots
 
     tracks = plots.lunar_tracks(_synthetic_lunar_result())
     # world x = obs0 * W/2 + W/2; world y = obs1 * H/2 + H/4 + 18/30
@@ -463,7 +469,7 @@ def test_lunar_tracks_map_observations_to_metres():
 
 
 def test_figures_are_written(tmp_path):
-    from rsajax import plots
+    from rsajax.evaluation import plots
 
     tracks = plots.lunar_tracks(_synthetic_lunar_result())
     reacher = plots.lunar_tracks(_synthetic_lunar_result(), target=np.full((3, 2), 5.0))

@@ -8,10 +8,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rsajax import copilot as cp
-from rsajax import evaluate as ev
-from rsajax import pilot_factory, pilots
 from rsajax.envs import make
+from rsajax.evaluation import rollout
+from rsajax.models import copilot as cp
+from rsajax.pilots import factory as pilot_factory
+from rsajax.pilots import surrogates as pilots
 
 
 def _constant_residual_copilot(key, residual, full_obs):
@@ -43,11 +44,11 @@ def test_each_pair_is_flown_as_evaluate_flies_it_alone(setup):
     world, params, flyers, copilots = setup
     pairs = [(0, 0), (1, 0), (1, 1), (0, 2), (1, 2)]
     keys = [jax.random.PRNGKey(10 + i) for i in range(len(pairs))]
-    results = ev.evaluate_many(world, params, flyers, copilots, pairs, 16, keys, max_steps=60)
+    results = rollout.evaluate_many(world, params, flyers, copilots, pairs, 16, keys, max_steps=60)
     assert len(results) == len(pairs)
     for (p, c), key, got in zip(pairs, keys, results, strict=True):
-        copilot = None if copilots[c] is None else ev.Copilot(copilots[c], cp.copilot_act)
-        want = ev.evaluate(world, params, flyers[p], copilot, 16, key, max_steps=60)
+        copilot = None if copilots[c] is None else rollout.Copilot(copilots[c], cp.copilot_act)
+        want = rollout.evaluate(world, params, flyers[p], copilot, 16, key, max_steps=60)
         np.testing.assert_array_equal(got.length, want.length)
         np.testing.assert_array_equal(got.crash, want.crash)
         np.testing.assert_array_equal(got.timeout, want.timeout)
@@ -64,12 +65,12 @@ def test_each_pair_is_flown_as_evaluate_flies_it_alone(setup):
 def test_bad_input_is_refused_before_compiling(setup):
     world, params, flyers, copilots = setup
     key = jax.random.PRNGKey(0)
-    with pytest.raises(ev.EvaluationError, match="no pairs"):
-        ev.evaluate_many(world, params, flyers, copilots, [], 4, [])
-    with pytest.raises(ev.EvaluationError, match="2 keys for 1 pairs"):
-        ev.evaluate_many(world, params, flyers, copilots, [(0, 0)], 4, [key, key])
-    with pytest.raises(ev.EvaluationError, match="out of range"):
-        ev.evaluate_many(world, params, flyers, copilots, [(2, 0)], 4, [key])
+    with pytest.raises(rollout.EvaluationError, match="no pairs"):
+        rollout.evaluate_many(world, params, flyers, copilots, [], 4, [])
+    with pytest.raises(rollout.EvaluationError, match="2 keys for 1 pairs"):
+        rollout.evaluate_many(world, params, flyers, copilots, [(0, 0)], 4, [key, key])
+    with pytest.raises(rollout.EvaluationError, match="out of range"):
+        rollout.evaluate_many(world, params, flyers, copilots, [(2, 0)], 4, [key])
     other = cp.init_copilot(key, "affine", 7, 2, (8, 8))
-    with pytest.raises(ev.EvaluationError, match="different families or sizes"):
-        ev.evaluate_many(world, params, flyers, [copilots[0], other], [(0, 1)], 4, [key])
+    with pytest.raises(rollout.EvaluationError, match="different families or sizes"):
+        rollout.evaluate_many(world, params, flyers, [copilots[0], other], [(0, 1)], 4, [key])

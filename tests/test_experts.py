@@ -19,7 +19,9 @@ import numpy as np
 import pytest
 from flax import struct
 
-from rsajax import checkpoint_io, experts
+from rsajax import experts
+from rsajax.io import model_files as checkpoint_io
+from rsajax.pilots import expert_files, expert_training
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = REPO / "models" / "experts"
@@ -28,9 +30,13 @@ SHIPPED = REPO / "models" / "experts"
 def brax_policy(env: str, hidden=(16, 16), seed=0, spread=3.0, value_hidden=(8,)):
     """Randomly initialised Brax PPO networks of `env`'s expert shape: (networks, params)."""
 
-    config = experts.load_config(env, overrides={"hidden": hidden, "value_hidden": value_hidden})
-    env_obj = experts.make_training_env(env)
-    nets = experts.brax_networks_factory(config)(env_obj.observation_size, env_obj.action_size)
+    config = expert_training.load_config(
+        env, overrides={"hidden": hidden, "value_hidden": value_hidden}
+    )
+    env_obj = expert_training.make_training_env(env)
+    nets = expert_training.brax_networks_factory(config)(
+        env_obj.observation_size, env_obj.action_size
+    )
     key_policy, key_value = jax.random.split(jax.random.PRNGKey(seed))
     policy = nets.policy_network.init(key_policy)
     # Brax starts the head near zero; spread it so that tanh's saturation is exercised
@@ -43,11 +49,11 @@ def write_expert(path, env="lunar_lander", hidden=(16, 16), seed=0, spread=3.0, 
     `with_brax=True` stores Brax's trees as training does."""
     value_hidden = brax.get("value_hidden", (8,))
     nets, params, config = brax_policy(env, hidden, seed, spread, value_hidden)
-    tanh = experts.brax_to_tanh_params(params[1], 4 if env.startswith("drone") else 2)
+    tanh = expert_training.brax_to_tanh_params(params[1], 4 if env.startswith("drone") else 2)
     record = {"steps": 123, "seconds": 1.0, "history": [{"step": 123}]}
     if brax.get("with_brax"):
         record["brax_params"] = params
-    experts.save_expert(path, config, tanh, record, "test")
+    expert_files.save_expert(path, config, tanh, record, "test")
     return nets, params
 
 
@@ -72,7 +78,7 @@ def test_loaded_expert_matches_brax_inference(tmp_path, env, family, n_read):
     from brax.training.agents.ppo import networks as ppo_networks
 
     nets, params = write_expert(tmp_path / "e.npz", env)
-    pilot = experts.load_expert(tmp_path / "e.npz")
+    pilot = expert_files.load_expert(tmp_path / "e.npz")
     obs = raw_obs(family, 256)
     module = importlib.import_module(f"rsajax.envs.{family}")
     x = (obs[:, :n_read] - module.OBS_MEAN[:n_read]) / np.maximum(module.OBS_STD[:n_read], 0.01)
@@ -89,10 +95,10 @@ def test_loaded_expert_matches_brax_inference(tmp_path, env, family, n_read):
 
 
 def test_expert_is_the_base_of_the_surrogates(tmp_path):
-    from rsajax import pilots
+    from rsajax.pilots import surrogates as pilots
 
     write_expert(tmp_path / "e.npz")
-    expert = experts.load_expert(tmp_path / "e.npz")
+    expert = expert_files.load_expert(tmp_path / "e.npz")
     obs = jnp.asarray(raw_obs("lunar", 64))
     key = jax.random.PRNGKey(0)
     base, _ = expert.act(expert.params, expert.init(key, 64), obs, key)
@@ -137,9 +143,9 @@ def test_reacher_expert_reads_the_target(tmp_path):
 
     params = lunar.default_params()
     write_expert(tmp_path / "r.npz", "lunar_reacher", spread=1.0)
-    pilot = experts.load_expert(tmp_path / "r.npz")
+    pilot = expert_files.load_expert(tmp_path / "r.npz")
     target = jnp.array([5.0, 11.0, 25.0 / 30.0])
-    shown = experts.TargetVisibleWorld(_StubWorld(target))
+    shown = expert_files.TargetVisibleWorld(_StubWorld(target))
     state = shown.reset(jax.random.PRNGKey(3), params)
     assert state.obs.shape == (33,) and state.info["final_obs"].shape == (33,)
     w2, h2 = params.world_width / 2, params.world_height / 2
@@ -173,74 +179,74 @@ def test_model_file_header_and_size(tmp_path, env):
 
 
 def test_missing_and_malformed_files(tmp_path):
-    with pytest.raises(experts.ExpertError, match="no such model file"):
-        experts.load_expert(tmp_path / "absent.npz")
+    with pytest.raises(expert_files.ExpertError, match="no such model file"):
+        expert_files.load_expert(tmp_path / "absent.npz")
     write_expert(tmp_path / "good.npz")
-    assert experts.is_expert_file(tmp_path / "good.npz")
-    assert not experts.is_expert_file(tmp_path / "absent.npz")
+    assert expert_files.is_expert_file(tmp_path / "good.npz")
+    assert not expert_files.is_expert_file(tmp_path / "absent.npz")
     with pytest.raises(
-        experts.ExpertError, match="a lunar expert .lunar_lander., expected a drone"
+        expert_files.ExpertError, match="a lunar expert .lunar_lander., expected a drone"
     ):
-        experts.load_expert(tmp_path / "good.npz", world="drone")
+        expert_files.load_expert(tmp_path / "good.npz", world="drone")
     cut = tmp_path / "cut.npz"
     cut.write_bytes((tmp_path / "good.npz").read_bytes()[:300])
-    with pytest.raises(experts.ExpertError, match="not a readable model file"):
-        experts.load_expert(cut)
+    with pytest.raises(expert_files.ExpertError, match="not a readable model file"):
+        expert_files.load_expert(cut)
     checkpoint_io.save_model(
         tmp_path / "bc.npz", {"kind": "bc_pilot"}, {"policy": {"w": np.ones(2)}}
     )
-    assert not experts.is_expert_file(tmp_path / "bc.npz")
-    with pytest.raises(experts.ExpertError, match="'bc_pilot' model, not an expert"):
-        experts.load_expert(tmp_path / "bc.npz")
+    assert not expert_files.is_expert_file(tmp_path / "bc.npz")
+    with pytest.raises(expert_files.ExpertError, match="'bc_pilot' model, not an expert"):
+        expert_files.load_expert(tmp_path / "bc.npz")
     header, trees = checkpoint_io.load_model(tmp_path / "good.npz")
     header = {k: v for k, v in header.items() if k not in ("format", "version")}
     wrong = {"policy": {"params": dict(trees["policy"]["params"])}}
     wrong["policy"]["params"]["fc1"] = {"kernel": np.ones((7, 16)), "bias": np.ones(16)}
     checkpoint_io.save_model(tmp_path / "shape.npz", header, wrong)
-    with pytest.raises(experts.ExpertError, match="not a TanhPolicy on 9 inputs"):
-        experts.load_expert(tmp_path / "shape.npz")
+    with pytest.raises(expert_files.ExpertError, match="not a TanhPolicy on 9 inputs"):
+        expert_files.load_expert(tmp_path / "shape.npz")
     nan = {"policy": {"params": dict(trees["policy"]["params"])}}
     nan["policy"]["params"]["fc2"] = {
         "kernel": np.full_like(trees["policy"]["params"]["fc2"]["kernel"], np.nan),
         "bias": trees["policy"]["params"]["fc2"]["bias"],
     }
     checkpoint_io.save_model(tmp_path / "nan.npz", header, nan)
-    with pytest.raises(experts.ExpertError, match="non-finite"):
-        experts.load_expert(tmp_path / "nan.npz")
+    with pytest.raises(expert_files.ExpertError, match="non-finite"):
+        expert_files.load_expert(tmp_path / "nan.npz")
     checkpoint_io.save_model(tmp_path / "clip.npz", {**header, "input_clip": "big"}, trees)
-    with pytest.raises(experts.ExpertError, match="input_clip"):
-        experts.load_expert(tmp_path / "clip.npz")
+    with pytest.raises(expert_files.ExpertError, match="input_clip"):
+        expert_files.load_expert(tmp_path / "clip.npz")
     missing = {"policy": {"params": {"fc1": trees["policy"]["params"]["fc1"]}}}
     checkpoint_io.save_model(tmp_path / "missing.npz", header, missing)
-    with pytest.raises(experts.ExpertError, match="no policy/params"):
-        experts.load_expert(tmp_path / "missing.npz")
+    with pytest.raises(expert_files.ExpertError, match="no policy/params"):
+        expert_files.load_expert(tmp_path / "missing.npz")
     with zipfile.ZipFile(tmp_path / "junk.npz", "w") as z:
         z.writestr("x.npy", b"junk")
-    with pytest.raises(experts.ExpertError, match="junk.npz"):
-        experts.load_expert(tmp_path / "junk.npz")
+    with pytest.raises(expert_files.ExpertError, match="junk.npz"):
+        expert_files.load_expert(tmp_path / "junk.npz")
 
 
 def test_config_errors(tmp_path):
-    with pytest.raises(experts.ExpertError, match="unknown key"):
-        experts.load_config("lunar_lander", overrides={"learning_rat": 1e-3})
-    with pytest.raises(experts.ExpertError, match="num_envs"):
-        experts.load_config("lunar_lander", overrides={"num_envs": 1000})
-    with pytest.raises(experts.ExpertError, match="env"):
-        experts.load_config("lunar_lander_general")
+    with pytest.raises(expert_files.ExpertError, match="unknown key"):
+        expert_training.load_config("lunar_lander", overrides={"learning_rat": 1e-3})
+    with pytest.raises(expert_files.ExpertError, match="num_envs"):
+        expert_training.load_config("lunar_lander", overrides={"num_envs": 1000})
+    with pytest.raises(expert_files.ExpertError, match="env"):
+        expert_training.load_config("lunar_lander_general")
     preset = tmp_path / "p.yaml"
     preset.write_text("env: drone_reacher\n")
-    with pytest.raises(experts.ExpertError, match="for env 'drone_reacher'"):
-        experts.load_config("lunar_lander", preset)
-    with pytest.raises(experts.ExpertError, match="not found"):
-        experts.load_config("lunar_lander", tmp_path / "absent.yaml")
+    with pytest.raises(expert_files.ExpertError, match="for env 'drone_reacher'"):
+        expert_training.load_config("lunar_lander", preset)
+    with pytest.raises(expert_files.ExpertError, match="not found"):
+        expert_training.load_config("lunar_lander", tmp_path / "absent.yaml")
     preset.write_text("env: [lunar\n")
-    with pytest.raises(experts.ExpertError, match="not valid YAML"):
-        experts.load_config("lunar_lander", preset)
+    with pytest.raises(expert_files.ExpertError, match="not valid YAML"):
+        expert_training.load_config("lunar_lander", preset)
     preset.write_text("- 1\n")
-    with pytest.raises(experts.ExpertError, match="mapping"):
-        experts.load_config("lunar_lander", preset)
-    for env in experts.EXPERT_ENVS:  # the shipped presets are valid
-        assert experts.load_config(env).env == env
+    with pytest.raises(expert_files.ExpertError, match="mapping"):
+        expert_training.load_config("lunar_lander", preset)
+    for env in expert_files.EXPERT_ENVS:  # the shipped presets are valid
+        assert expert_training.load_config(env).env == env
 
 
 def test_cli_refuses_to_overwrite(tmp_path, capsys):
@@ -253,13 +259,16 @@ def test_device_put_replicated_shim():
     import types
 
     bare = types.SimpleNamespace()  # a jax without the function, like jax 0.11
-    assert experts.install_device_put_replicated_shim(bare)
-    assert bare.device_put_replicated is experts.device_put_replicated
+    assert expert_training.install_device_put_replicated_shim(bare)
+    assert bare.device_put_replicated is expert_training.device_put_replicated
     own = types.SimpleNamespace(device_put_replicated=len)  # one that has it is left alone
-    assert not experts.install_device_put_replicated_shim(own) and own.device_put_replicated is len
+    assert (
+        not expert_training.install_device_put_replicated_shim(own)
+        and own.device_put_replicated is len
+    )
     tree = {"a": jnp.arange(3.0), "b": jnp.float32(2.0)}
     devices = jax.local_devices()
-    out = experts.device_put_replicated(tree, devices)
+    out = expert_training.device_put_replicated(tree, devices)
     n = len(devices)
     assert out["a"].shape == (n, 3) and out["b"].shape == (n,)
     np.testing.assert_array_equal(out["a"][0], tree["a"])
@@ -278,7 +287,7 @@ def test_brax_replication_runs_on_the_shim(monkeypatch):
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
-        monkeypatch.setattr(jax, "device_put_replicated", experts.device_put_replicated)
+        monkeypatch.setattr(jax, "device_put_replicated", expert_training.device_put_replicated)
     tree = {"w": jnp.arange(6.0).reshape(2, 3), "step": jnp.float32(7.0)}
     replicated = brax_pmap.bcast_local_devices(tree, 1)
     brax_pmap.assert_is_replicated(replicated)

@@ -1,4 +1,4 @@
-"""Exporting a trained copilot (rsajax.export, and train.run's RUN/copilot.npz)."""
+"""Exporting a trained copilot (rsajax.export, and driver.run's RUN/copilot.npz)."""
 
 from __future__ import annotations
 
@@ -10,9 +10,12 @@ import pytest
 from tiny_affine import TINY_AFFINE
 
 from rsajax import config as config_lib
-from rsajax import copilot as cp
-from rsajax import evaluate, export, train
-from rsajax.checkpoint_io import load_model
+from rsajax import export
+from rsajax.evaluation import rollout, sources
+from rsajax.io.model_files import load_model
+from rsajax.models import copilot as cp
+from rsajax.training import driver, run_folder
+from rsajax.training import export as export_lib
 
 PRESET = str(Path(__file__).resolve().parents[1] / "configs" / "affine_test.yaml")
 
@@ -24,14 +27,14 @@ def tiny(*extra):
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("export") / "run"
-    state, code = train.run(tiny("total_steps=128"), run_dir)
+    state, code = driver.run(tiny("total_steps=128"), run_dir)
     assert code == 0
     return run_dir, state
 
 
 def test_finished_run_writes_its_copilot(finished):
     run_dir, state = finished
-    header, trees = load_model(run_dir / export.COPILOT_FILE, "copilot")
+    header, trees = load_model(run_dir / run_folder.COPILOT_FILE, "copilot")
     assert header["env_steps"] == int(state.env_steps)
     assert header["update"] == int(state.update)
     assert header["config"]["env"]["name"] == "affine"
@@ -57,8 +60,8 @@ def test_exported_copilot_acts_as_the_trained_one(finished, tmp_path):
     own copilot on the same inputs (the file's goal-free layout against the state's gated
     full one, equal up to the order of the first layer's float32 sums)."""
     run_dir, state = finished
-    out = export.export_run(run_dir, tmp_path / "c.npz")
-    loaded = evaluate.load_copilot_source(out, "affine")
+    out = export_lib.export_run(run_dir, tmp_path / "c.npz")
+    loaded = sources.load_copilot_source(out, "affine")
     obs = jax.random.normal(jax.random.PRNGKey(1), (5, state.env_state.obs.shape[-1]))
     pilot_action = jax.random.uniform(jax.random.PRNGKey(2), (5, 2), minval=-1, maxval=1)
     assert loaded.params.full_obs is False
@@ -82,7 +85,7 @@ def test_exported_copilot_acts_as_the_trained_one(finished, tmp_path):
 
 def test_export_refuses_to_overwrite_and_names_missing_runs(finished, tmp_path, capsys):
     run_dir, _ = finished
-    assert export.main([str(run_dir), "--out", str(run_dir / export.COPILOT_FILE)]) == 2
+    assert export.main([str(run_dir), "--out", str(run_dir / run_folder.COPILOT_FILE)]) == 2
     assert "already exists" in capsys.readouterr().err
     assert export.main([str(tmp_path / "nope")]) == 2
     assert "no such run folder" in capsys.readouterr().err
@@ -98,15 +101,17 @@ def test_a_run_folder_means_its_final_copilot_not_the_best_one(finished, tmp_pat
     run_dir, _ = finished
     run = tmp_path / "run"
     shutil.copytree(run_dir, run)
-    header, trees = load_model(run / export.COPILOT_FILE, "copilot")
+    header, trees = load_model(run / run_folder.COPILOT_FILE, "copilot")
     zeroed = jax.tree.map(np.zeros_like, trees["policy"])
-    from rsajax.checkpoint_io import save_model
+    from rsajax.io.model_files import save_model
 
-    save_model(run / train.BEST_COPILOT_FILE, header, {"policy": zeroed, "value": trees["value"]})
-    loaded = evaluate.load_copilot_source(run, "affine")
-    assert Path(loaded.source).name == export.COPILOT_FILE
-    (run / export.COPILOT_FILE).unlink()
-    with pytest.raises(evaluate.EvaluationError, match="copilot_best.npz"):
-        evaluate.load_copilot_source(run, "affine")
-    best = evaluate.load_copilot_source(run / train.BEST_COPILOT_FILE, "affine")  # by path
-    assert Path(best.source).name == train.BEST_COPILOT_FILE
+    save_model(
+        run / run_folder.BEST_COPILOT_FILE, header, {"policy": zeroed, "value": trees["value"]}
+    )
+    loaded = sources.load_copilot_source(run, "affine")
+    assert Path(loaded.source).name == run_folder.COPILOT_FILE
+    (run / run_folder.COPILOT_FILE).unlink()
+    with pytest.raises(rollout.EvaluationError, match="copilot_best.npz"):
+        sources.load_copilot_source(run, "affine")
+    best = sources.load_copilot_source(run / run_folder.BEST_COPILOT_FILE, "affine")  # by path
+    assert Path(best.source).name == run_folder.BEST_COPILOT_FILE

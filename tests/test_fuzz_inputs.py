@@ -22,10 +22,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rsajax import bc, checkpoint_io, train
-from rsajax import checkpoint as ckpt
 from rsajax import config as C
-from rsajax.interop import rsa
+from rsajax import train
+from rsajax.io import checkpoints as ckpt
+from rsajax.io import model_files as checkpoint_io
+from rsajax.io import release as rsa
+from rsajax.pilots import bc
 
 SETTINGS = settings(
     max_examples=40,

@@ -1,13 +1,13 @@
 """Human data survives a kill: the demonstration recorder and the study logs.
 
-A subprocess runs the real recording path, `rsajax.play.PlayLoop` ->
-`rsajax.play.EpisodeRecorder` -> `rsajax.bc.write_episode`, plus the study's per-episode
-log (`rsajax.study.append_jsonl`), with scripted input. The world is a numpy stand-in
-with the lander's shapes (obs 31, action 2; episodes of 20-40 steps) because the lunar
-and drone worlds take minutes to compile on this machine; the play loop, the recorder
-and the writers are the production code. The process is killed with SIGKILL in the
-middle of an episode, and in the middle of writing an episode file; every finished
-episode must then read back, bit for bit, through rsajax.bc's reader.
+A subprocess runs the real recording path, `rsajax.human.play_loop.PlayLoop` ->
+`rsajax.human.play_loop.EpisodeRecorder` -> `rsajax.pilots.bc.write_episode`, plus the study's
+per-episode log (`rsajax.human.study_protocol.append_jsonl`), with scripted input. The world is a
+numpy stand-in with the lander's shapes (obs 31, action 2; episodes of 20-40 steps) because the
+lunar and drone worlds take minutes to compile on this machine; the play loop, the recorder and the
+writers are the production code. The process is killed with SIGKILL in the middle of an episode, and
+in the middle of writing an episode file; every finished episode must then read back, bit for bit,
+through rsajax.pilots.bc's reader.
 """
 
 from __future__ import annotations
@@ -24,7 +24,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rsajax import bc, study
+from rsajax.human import study_protocol as protocol
+from rsajax.pilots import bc
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -32,7 +33,9 @@ RECORDER = r"""
 import os, sys, time
 from pathlib import Path
 import numpy as np
-from rsajax import bc, play, study
+from rsajax.human import play_loop
+from rsajax.human import study_protocol as protocol
+from rsajax.pilots import bc
 
 out = Path(sys.argv[1])
 slow_write = float(os.environ.get("SLOW_WRITE_S", "0"))
@@ -52,7 +55,7 @@ def episode_arrays(index):
     return obs, action
 
 class ScriptedWorld:
-    # stands in for play.Stepper: replays episode_arrays(i) for the i-th episode
+    # stands in for play_loop.Stepper: replays episode_arrays(i) for the i-th episode
     def __init__(self, first):
         self.next_index = first
     def reset(self):
@@ -64,22 +67,22 @@ class ScriptedWorld:
         self.t += 1
         done = self.t == len(self.obs)
         time.sleep(0.002)  # a frame: the process is mid-episode almost all the time
-        return play.StepResult(obs=obs, pilot_action=np.asarray(pilot_action, np.float32),
+        return play_loop.StepResult(obs=obs, pilot_action=np.asarray(pilot_action, np.float32),
                                residual=np.zeros(2, np.float32),
                                applied_action=np.asarray(pilot_action, np.float32),
                                reward=-1.0, done=done, success=done, crash=False, timeout=False)
 
-recorder = play.EpisodeRecorder(out / "demos", "lunar_lander", "p01")
+recorder = play_loop.EpisodeRecorder(out / "demos", "lunar_lander", "p01")
 first = recorder._next_index()
 world = ScriptedWorld(first)
 log = out / "study" / "p01" / "episodes.jsonl"
 
 def on_end(outcome, trajectory):
     recorder(outcome, trajectory)
-    study.append_jsonl(log, {"index": first + outcome.index, "steps": outcome.steps,
+    protocol.append_jsonl(log, {"index": first + outcome.index, "steps": outcome.steps,
                              "file": recorder.written[-1].name})
 
-loop = play.PlayLoop(world, 10_000, auto_start=True, end_hold_s=0.0, on_episode_end=on_end)
+loop = play_loop.PlayLoop(world, 10_000, auto_start=True, end_hold_s=0.0, on_episode_end=on_end)
 print("ready", flush=True)
 while not loop.finished:
     # scripted input: the recorded action is the scripted pilot's own
@@ -150,7 +153,7 @@ def check_intact(out: Path) -> int:
     assert [int(p.stem.split("_")[1]) for p in files] == list(range(len(files)))
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no truncated line either: whole records only
-        records = study.read_jsonl(out / "study" / "p01" / "episodes.jsonl")
+        records = protocol.read_jsonl(out / "study" / "p01" / "episodes.jsonl")
     # the log line follows the file: a kill between them loses at most that one line
     assert len(files) - 1 <= len(records) <= len(files)
     assert [r["file"] for r in records] == [p.name for p in files[: len(records)]]
@@ -194,14 +197,14 @@ def test_append_after_a_cut_short_record_keeps_the_log_readable(tmp_path):
     append used to glue its record onto it, making the line malformed *mid-file*
     (read_jsonl then raised); now the partial, never-acknowledged record is dropped."""
     log = tmp_path / "episodes.jsonl"
-    study.append_jsonl(log, {"index": 0})
-    study.append_jsonl(log, {"index": 1})
+    protocol.append_jsonl(log, {"index": 0})
+    protocol.append_jsonl(log, {"index": 1})
     with log.open("a") as f:
         f.write('{"index": 2, "ste')  # cut short
     with pytest.warns(UserWarning, match="truncated last line"):
-        assert [r["index"] for r in study.read_jsonl(log)] == [0, 1]
-    study.append_jsonl(log, {"index": 2})
+        assert [r["index"] for r in protocol.read_jsonl(log)] == [0, 1]
+    protocol.append_jsonl(log, {"index": 2})
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        assert [r["index"] for r in study.read_jsonl(log)] == [0, 1, 2]
+        assert [r["index"] for r in protocol.read_jsonl(log)] == [0, 1, 2]
     assert log.read_text().endswith("\n") and json.loads(log.read_text().splitlines()[-1])

@@ -1,4 +1,4 @@
-"""rsajax.input: keyboard ramps, gamepad mapping and its YAML file, calibration."""
+"""rsajax.human.input: keyboard ramps, gamepad mapping and its YAML file, calibration."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import yaml
 
-from rsajax import input as rinput
+from rsajax.human import input as rinput
 
 
 def _ramp_reference(held_sequence, rise, release, dt, n):

@@ -1,11 +1,11 @@
-"""rsajax.losses against numbers worked out by hand (in the comments)."""
+"""rsajax.training.losses against numbers worked out by hand (in the comments)."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rsajax import losses
+from rsajax.training import losses
 
 GAMMA, LAM = 0.5, 0.5  # round numbers keep the hand arithmetic exact
 

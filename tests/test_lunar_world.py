@@ -391,7 +391,7 @@ def test_position_unroll_gives_the_same_states():
     that lands (the contact position passes run), in one program, so the comparison sees
     the loop's semantics and not two programs' float rounding; one pass fewer (a
     wrong exit) is 1e-3 away, far outside the bound."""
-    from rsajax.pilot_factory import scripted_lunar_expert
+    from rsajax.pilots.factory import scripted_lunar_expert
 
     cheap = PARAMS.replace(velocity_iterations=6, contact_iterations=6, position_iterations=5)
     world, _ = make("lunar_lander")

@@ -1,4 +1,4 @@
-"""rsajax.networks against plain numpy forward passes and Gaussian closed forms."""
+"""rsajax.models.networks against plain numpy forward passes and Gaussian closed forms."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rsajax.networks import (
+from rsajax.models.networks import (
     GaussianPolicy,
     TanhPolicy,
     ValueNet,

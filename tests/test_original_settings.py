@@ -20,9 +20,12 @@ import pytest
 import yaml
 
 from rsajax import config as C
-from rsajax import copilot as cp
-from rsajax import crppo, export, losses, pilots, sweep
-from rsajax.checkpoint_io import load_model
+from rsajax.evaluation import sources
+from rsajax.io.model_files import load_model
+from rsajax.models import copilot as cp
+from rsajax.pilots import surrogates as pilots
+from rsajax.training import crppo, losses
+from rsajax.training import sweep as sweep_lib
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from tiny_affine import TINY_AFFINE  # noqa: E402
@@ -477,16 +480,15 @@ def test_trainer_holds_a_gated_copilot_and_exports_its_layout(sees_goal, tmp_pat
     assert float(state.copilot.goal_gate) == float(sees_goal)
     assert state.copilot.full_obs is True  # one shape for both: 7 obs + 2 actions
     assert state.copilot.policy["params"]["fc1"]["kernel"].shape[0] == 9
-    path = export.write_copilot(tmp_path / "copilot.npz", config, state)
+    path = cp.write_copilot(tmp_path / "copilot.npz", config, state)
     header, trees = load_model(path, "copilot")
     assert header["full_obs"] is sees_goal
     rows = 9 if sees_goal else 8
     assert trees["policy"]["params"]["fc1"]["kernel"].shape[0] == rows
     assert trees["value"]["params"]["vf_fc1"]["kernel"].shape[0] == rows
     # the file's nets compute the state's (gated) value
-    from rsajax import evaluate
 
-    loaded = evaluate.load_copilot_source(path, "affine")
+    loaded = sources.load_copilot_source(path, "affine")
     assert loaded.params.full_obs is sees_goal
     obs = jax.random.normal(jax.random.PRNGKey(1), (6, 7))
     pilot_action = jax.random.uniform(jax.random.PRNGKey(2), (6, 2), minval=-1, maxval=1)
@@ -624,7 +626,7 @@ def test_sweep_of_original_and_default_settings_equals_runs_alone(tmp_path):
     )
     _, runs = C.load_sweep(path)
     assert [name for name, _ in runs] == ["default_s0", "original_s0"]
-    trainer = sweep.make_sweep_trainer(runs)
+    trainer = sweep_lib.make_sweep_trainer(runs)
     assert trainer.pilot_index == [0, 0]
     n = trainer.n_updates
     assert n == 4

@@ -1,4 +1,4 @@
-"""rsajax.pilot_factory: training and evaluation build their pilots in one place, and a
+"""rsajax.pilots.factory: training and evaluation build their pilots in one place, and a
 config can name every pilot the evaluator can load (an expert file included)."""
 
 from pathlib import Path
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from rsajax import config as C
-from rsajax import evaluate as ev
-from rsajax import pilot_factory
+from rsajax.evaluation import rollout, sources
+from rsajax.pilots import factory as pilot_factory
 
 ROOT = Path(__file__).resolve().parents[1]
 RELEASE = ROOT.parent / "shared" / "rsa_release"
@@ -38,7 +38,7 @@ def test_an_expert_file_in_the_config_flies_as_the_evaluator_loads_it():
         "env.name=lunar_lander", "pilot.kind=laggy", "pilot.source=file",
         f"pilot.model={PROJECT_LUNAR}",
     )  # fmt: skip
-    loaded = ev.load_pilot("laggy", "lunar_lander", PROJECT_LUNAR)
+    loaded = sources.load_pilot("laggy", "lunar_lander", PROJECT_LUNAR)
     assert pilot.source == loaded.source == str(PROJECT_LUNAR)
     np.testing.assert_array_equal(_actions(pilot, 31), _actions(loaded, 31))
     # the project source names the same file
@@ -51,7 +51,7 @@ def test_release_and_file_sources_agree_with_the_evaluator():
     ckpt = sorted((RELEASE / "lunar_lander_agent" / "ckpts").glob("*.pt"))[-1]
     released = _config_pilot("env.name=lunar_lander", f"pilot.release_dir={RELEASE}")
     from_file = _config_pilot("env.name=lunar_lander", "pilot.source=file", f"pilot.model={ckpt}")
-    loaded = ev.load_pilot("noisy", "lunar_lander", release_dir=RELEASE)
+    loaded = sources.load_pilot("noisy", "lunar_lander", release_dir=RELEASE)
     for other in (from_file, loaded):
         np.testing.assert_array_equal(_actions(released, 31), _actions(other, 31))
     folder = RELEASE / "behavioral_cloning_agents_lunar"
@@ -59,7 +59,7 @@ def test_release_and_file_sources_agree_with_the_evaluator():
         "env.name=lunar_lander", "pilot.kind=imitation", "pilot.source=file",
         f"pilot.model={folder}", "pilot.bc_models=[bc1, bc3]",
     )  # fmt: skip
-    loaded = ev.load_pilot("imitation", "lunar_lander", folder, include=["bc1", "bc3"])
+    loaded = sources.load_pilot("imitation", "lunar_lander", folder, include=["bc1", "bc3"])
     assert loaded.name == "imitation[bc1,bc3]"
     np.testing.assert_array_equal(_actions(bc, 31), _actions(loaded, 31))
 
@@ -70,7 +70,7 @@ def test_model_belongs_to_the_file_source():
     with pytest.raises(C.ConfigError, match=r"^pilot\.model"):
         C.load(None, ["pilot.source=project", f"pilot.model={PROJECT_LUNAR}"])
     assert C.PILOT_SOURCES == pilot_factory.SOURCES
-    assert C.PILOT_KINDS == pilot_factory.KINDS == ev.PILOT_KINDS
+    assert C.PILOT_KINDS == pilot_factory.KINDS == sources.PILOT_KINDS
 
 
 def test_errors_name_the_config_key_or_the_file(tmp_path):
@@ -81,8 +81,8 @@ def test_errors_name_the_config_key_or_the_file(tmp_path):
         _config_pilot("env.name=lunar_lander", f"pilot.release_dir={tmp_path / 'absent'}")
     with pytest.raises(C.ConfigError, match=r"^pilot\.source: no scripted drone pilot"):
         _config_pilot("env.name=drone_reacher", "env.fuel_term=false", "pilot.source=scripted")
-    with pytest.raises(ev.EvaluationError, match=str(missing)):
-        ev.load_pilot("expert", "lunar_lander", missing)
+    with pytest.raises(rollout.EvaluationError, match=str(missing)):
+        sources.load_pilot("expert", "lunar_lander", missing)
 
 
 def test_the_affine_world_has_its_scripted_expert_in_both():
@@ -93,5 +93,5 @@ def test_the_affine_world_has_its_scripted_expert_in_both():
     np.testing.assert_array_equal(
         _actions(built, 7), _actions(pilot_factory.affine_expert(params), 7)
     )
-    zero = ev.load_pilot("zero", "affine")
+    zero = sources.load_pilot("zero", "affine")
     assert zero.name == "zero" and not _actions(zero, 7).any()

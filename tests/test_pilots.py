@@ -1,4 +1,4 @@
-"""Surrogate pilots (rsajax.pilots): exact behaviour, rates within binomial tolerances,
+"""Surrogate pilots (rsajax.pilots.surrogates): exact behaviour, rates within binomial tolerances,
 and the released experts against plain numpy forward passes.
 
 Rates are checked to 5 binomial standard errors, so a correct pilot fails with probability
@@ -16,8 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rsajax import pilots
-from rsajax.networks import TanhPolicy
+from rsajax.models.networks import TanhPolicy
+from rsajax.pilots import surrogates as pilots
 
 SHARED = Path(__file__).parents[2] / "shared"
 RELEASE = SHARED / "rsa_release"
@@ -133,7 +133,7 @@ def test_spec_table_equals_world_module_constants(world):
 def test_release_stores_the_spec_normalisation(world, file):
     # The RL checkpoints keep the normalising wrapper's fixed mean/std (std already floored
     # at 0.01); they must be the spec's to its 4 decimals.
-    from rsajax.interop.rsa import obs_stats_of_checkpoint, read_checkpoint
+    from rsajax.io.release import obs_stats_of_checkpoint, read_checkpoint
 
     mean, std = obs_stats_of_checkpoint(read_checkpoint(RELEASE / file))
     ref_mean, ref_scale = pilots.obs_normalisation(world)
@@ -428,7 +428,7 @@ def test_pilots_vmap_over_probabilities():
 
 @needs_release
 def test_release_lunar_expert_equals_numpy_forward():
-    from rsajax.interop.rsa import read_checkpoint
+    from rsajax.io.release import read_checkpoint
 
     path = RELEASE / "lunar_lander_agent/ckpts/001000000.pt"
     pilot = pilots.release_lunar_expert(path)
@@ -444,7 +444,7 @@ def test_release_lunar_expert_equals_numpy_forward():
 
 @needs_release
 def test_release_drone_expert_equals_numpy_forward():
-    from rsajax.interop.rsa import read_checkpoint
+    from rsajax.io.release import read_checkpoint
 
     path = RELEASE / "drone_reacher_agent/ckpts/010485760.pt"
     pilot = pilots.release_drone_expert(path)
@@ -501,7 +501,7 @@ def test_release_bc_stack_of_chosen_people_holds_only_them():
 @needs_release
 def test_training_with_an_unknown_bc_model_is_a_config_error():
     from rsajax import config as config_lib
-    from rsajax import crppo
+    from rsajax.training import crppo
 
     config = config_lib.load(
         None,

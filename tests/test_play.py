@@ -18,8 +18,10 @@ import numpy as np
 import pytest
 from flax import struct
 
-from rsajax import bc, play
-from rsajax import input as rinput
+from rsajax.human import input as rinput
+from rsajax.human import play_loop
+from rsajax.human import window as window_lib
+from rsajax.pilots import bc
 
 pygame = pytest.importorskip("pygame")
 pygame.display.init()  # key names <-> codes need the video subsystem (dummy driver here)
@@ -42,7 +44,7 @@ class ToyWorld:
     """Point on a line: x += speed * clip(a0); reward = a0; success/crash/timeout flags."""
 
     name = "toy"
-    observation_size = 31  # lunar-sized, so recordings pass rsajax.bc's lunar validation
+    observation_size = 31  # lunar-sized, so recordings pass rsajax.pilots.bc's lunar validation
     action_size = 2
 
     def default_params(self):
@@ -110,7 +112,7 @@ class PushCopilot:
 
 def toy_stepper(copilot=None, seed=0):
     world = ToyWorld()
-    return play.Stepper("toy", copilot, seed, world=world, params=world.default_params())
+    return play_loop.Stepper("toy", copilot, seed, world=world, params=world.default_params())
 
 
 def key_event(kind, name):
@@ -132,16 +134,16 @@ def held_up_steps_to_goal(speed=0.1, goal=1.0, rise=5.0, dt=0.02):
 def test_loop_state_machine_and_outcomes():
     stepper = toy_stepper()
     ended = []
-    loop = play.PlayLoop(
+    loop = play_loop.PlayLoop(
         stepper, 2, end_hold_s=0.1, on_episode_end=lambda o, t: ended.append((o, t.arrays()))
     )
-    assert loop.phase is play.Phase.READY
+    assert loop.phase is play_loop.Phase.READY
     assert loop.tick(np.array([1.0, 0.0])) is None  # nothing moves before start
     assert float(stepper.state.pipeline_state.x) == 0.0
     loop.press_start()
     for _ in range(10):  # full thrust: 0.1 per step, goal 1.0 at step 10
         loop.tick(np.array([1.0, 0.0], np.float32))
-    assert loop.phase is play.Phase.ENDED
+    assert loop.phase is play_loop.Phase.ENDED
     o, traj = ended[0]
     assert (o.success, o.crash, o.steps) == (True, False, 10)
     assert o.episode_return == pytest.approx(10.0)
@@ -150,7 +152,7 @@ def test_loop_state_machine_and_outcomes():
     assert "Target reached!" in loop.view().message
     for _ in range(5):  # 0.1 s of ENDED -> next episode's READY
         loop.tick(np.zeros(2))
-    assert loop.phase is play.Phase.READY and loop.episode == 1
+    assert loop.phase is play_loop.Phase.READY and loop.episode == 1
     assert float(stepper.state.pipeline_state.x) == 0.0  # fresh reset
     assert loop.view().hud[0] == "Episode 2/2"
     loop.press_start()
@@ -165,7 +167,7 @@ def test_loop_state_machine_and_outcomes():
 
 def test_pause_freezes_the_world():
     stepper = toy_stepper()
-    loop = play.PlayLoop(stepper, 1)
+    loop = play_loop.PlayLoop(stepper, 1)
     loop.press_start()
     loop.tick(np.array([1.0, 0.0]))
     loop.toggle_pause()
@@ -192,7 +194,7 @@ def test_stepper_composes_residual_and_placebo_gain():
 
 
 def test_frame_timer_summary():
-    t = play.FrameTimer()
+    t = window_lib.FrameTimer()
     for i in range(105):
         t.add(float(i), 1.0, 2.0, 3.0)
     s = t.summary(skip=5)
@@ -214,7 +216,7 @@ def test_window_keyboard_play_through_real_event_path(tmp_path):
     }
     text: list[str] = []
     shot = tmp_path / "shot.png"
-    window = play.Window(
+    window = window_lib.Window(
         "toy",
         render_fn=toy_render,
         text_log=text,
@@ -223,11 +225,11 @@ def test_window_keyboard_play_through_real_event_path(tmp_path):
         screenshot={5: str(shot)},
     )
     outcomes = []
-    loop = play.PlayLoop(
+    loop = play_loop.PlayLoop(
         toy_stepper(), 1, end_hold_s=0.04, on_episode_end=lambda o, t: outcomes.append(o)
     )
     try:
-        assert window.run(loop, play.KeyboardSource("lunar"), max_frames=500)
+        assert window.run(loop, window_lib.KeyboardSource("lunar"), max_frames=500)
     finally:
         window.close()
     # the start press at frame 1 steps once with no key held (action 0); "up" is held from
@@ -243,7 +245,7 @@ def test_window_gamepad_play_with_scripted_joystick():
     joy = rinput.ScriptedJoystick(n_axes=6)
     mapping = rinput.default_mapping("lunar")  # main engine = -axis 4
 
-    class Driver(play.GamepadSource):
+    class Driver(window_lib.GamepadSource):
         """Presses A at frame 0, then holds the stick at half thrust."""
 
         frame = 0
@@ -257,9 +259,9 @@ def test_window_gamepad_play_with_scripted_joystick():
             Driver.frame += 1
             return super().start_pressed()
 
-    window = play.Window("toy", render_fn=toy_render, pace=False)
+    window = window_lib.Window("toy", render_fn=toy_render, pace=False)
     outcomes = []
-    loop = play.PlayLoop(toy_stepper(), 1, on_episode_end=lambda o, t: outcomes.append(t))
+    loop = play_loop.PlayLoop(toy_stepper(), 1, on_episode_end=lambda o, t: outcomes.append(t))
     try:
         window.run(loop, Driver(mapping, joy), max_frames=200)
     finally:
@@ -271,18 +273,18 @@ def test_window_gamepad_play_with_scripted_joystick():
 
 def test_escape_quits_and_loses_only_the_episode_in_flight():
     script = {1: [key_event(pygame.KEYDOWN, "space")], 4: [key_event(pygame.KEYDOWN, "escape")]}
-    window = play.Window("toy", render_fn=toy_render, event_script=script, pace=False)
+    window = window_lib.Window("toy", render_fn=toy_render, event_script=script, pace=False)
     ended = []
-    loop = play.PlayLoop(toy_stepper(), 3, on_episode_end=lambda o, t: ended.append(o))
+    loop = play_loop.PlayLoop(toy_stepper(), 3, on_episode_end=lambda o, t: ended.append(o))
     try:
-        assert window.run(loop, play.KeyboardSource("lunar")) is False
+        assert window.run(loop, window_lib.KeyboardSource("lunar")) is False
     finally:
         window.close()
     assert ended == [] and loop.steps == 3
 
 
 def test_script_parser_builds_key_events():
-    script = play._parse_script("0:space:tap,5:up:down,9:up:up", pygame)
+    script = window_lib.parse_script("0:space:tap,5:up:down,9:up:up", pygame)
     assert [e.type for e in script[0]] == [pygame.KEYDOWN]
     assert [e.type for e in script[1]] == [pygame.KEYUP]
     assert script[5][0].key == pygame.K_UP and script[9][0].type == pygame.KEYUP
@@ -293,12 +295,14 @@ def test_script_parser_builds_key_events():
 
 def test_recording_round_trips_into_bc_dataset(tmp_path):
     folder = tmp_path / "demos"
-    recorder = play.EpisodeRecorder(folder, "lunar_toy", pilot_name="tester")
-    loop = play.PlayLoop(toy_stepper(), 3, end_hold_s=0.0, auto_start=True, on_episode_end=recorder)
+    recorder = play_loop.EpisodeRecorder(folder, "lunar_toy", pilot_name="tester")
+    loop = play_loop.PlayLoop(
+        toy_stepper(), 3, end_hold_s=0.0, auto_start=True, on_episode_end=recorder
+    )
     script = [np.array([1.0, 0.3]), np.array([-1.0, -0.2]), np.array([0.5, 0.9])]
     trajectories = []
     for ep in range(3):
-        while loop.phase is not play.Phase.ENDED:
+        while loop.phase is not play_loop.Phase.ENDED:
             loop.tick(script[ep].astype(np.float32))
         trajectories.append(loop.trajectory.arrays())
         loop.press_start()
@@ -312,8 +316,8 @@ def test_recording_round_trips_into_bc_dataset(tmp_path):
     outcomes = [tuple(ep.flags) for ep in demos["tester"]]
     assert outcomes == [(1, 0, 0), (0, 1, 0), (1, 0, 0)]  # success, crash, success
     # a second session appends after the existing files, never overwriting them
-    again = play.EpisodeRecorder(folder, "lunar_toy", pilot_name="tester")
-    loop = play.PlayLoop(toy_stepper(), 1, auto_start=True, on_episode_end=again)
+    again = play_loop.EpisodeRecorder(folder, "lunar_toy", pilot_name="tester")
+    loop = play_loop.PlayLoop(toy_stepper(), 1, auto_start=True, on_episode_end=again)
     while not loop.outcomes:
         loop.tick(np.array([1.0, 0.0], np.float32))
     assert again.written[0].name == "episode_00003.npz"
@@ -323,8 +327,10 @@ def test_recording_round_trips_into_bc_dataset(tmp_path):
 def test_recorded_folder_trains_a_bc_pilot(tmp_path):
     """The BC trainer takes a recorded folder as it is and its pilot imitates the person."""
     folder = tmp_path / "demos"
-    recorder = play.EpisodeRecorder(folder, "lunar_toy", pilot_name="tester")
-    loop = play.PlayLoop(toy_stepper(), 4, end_hold_s=0.0, auto_start=True, on_episode_end=recorder)
+    recorder = play_loop.EpisodeRecorder(folder, "lunar_toy", pilot_name="tester")
+    loop = play_loop.PlayLoop(
+        toy_stepper(), 4, end_hold_s=0.0, auto_start=True, on_episode_end=recorder
+    )
     # A steady demonstrator with a hand's tremor: a = (0.6, -0.3) + N(0, 0.02^2) per step.
     # Without the tremor every action is the same and maximum likelihood is degenerate
     # (the std is driven towards the -20 clip and the mean oscillates: its worst error
@@ -332,13 +338,13 @@ def test_recorded_folder_trains_a_bc_pilot(tmp_path):
     tremor = np.random.default_rng(0)
     while not loop.finished:
         loop.tick((np.array([0.6, -0.3]) + 0.02 * tremor.standard_normal(2)).astype(np.float32))
-        if loop.phase is play.Phase.ENDED:
+        if loop.phase is play_loop.Phase.ENDED:
             loop.press_start()
     models = bc.train_bc_folder(folder, tmp_path / "models", jax.random.PRNGKey(0), epochs=300)
     assert set(models) == {"tester"} and models["tester"].exists()
-    from rsajax.checkpoint_io import load_model
-    from rsajax.networks import GaussianPolicy
-    from rsajax.pilots import obs_normalisation
+    from rsajax.io.model_files import load_model
+    from rsajax.models.networks import GaussianPolicy
+    from rsajax.pilots.surrogates import obs_normalisation
 
     header, trees = load_model(models["tester"], "bc_pilot")
     obs = bc.read_demonstrations(folder)["tester"][0].obs
@@ -356,16 +362,16 @@ def test_real_lunar_lander_window_frame_budget(tmp_path):
 
     Asserted on the process CPU time per frame (median), which a machine shared with other
     jobs does not inflate the way it inflates wall time; the wall figures are printed."""
-    stepper = play.Stepper("lunar_lander", None, 0)
+    stepper = play_loop.Stepper("lunar_lander", None, 0)
     script = {
         1: [key_event(pygame.KEYDOWN, "space")],
         2: [key_event(pygame.KEYDOWN, "up")],
         30: [key_event(pygame.KEYUP, "up")],
     }
-    window = play.Window("lunar_lander", event_script=script, pace=False)
-    loop = play.PlayLoop(stepper, 1)
+    window = window_lib.Window("lunar_lander", event_script=script, pace=False)
+    loop = play_loop.PlayLoop(stepper, 1)
     try:
-        window.run(loop, play.KeyboardSource("lunar"), max_frames=120)
+        window.run(loop, window_lib.KeyboardSource("lunar"), max_frames=120)
     finally:
         window.close()
     s = window.timer.summary()
@@ -382,17 +388,17 @@ def test_slow_renderer_skips_drawing_but_keeps_50_steps_per_second():
         return toy_render(world_name, state, params)
 
     script = {1: [key_event(pygame.KEYDOWN, "space")]}
-    window = play.Window("toy", render_fn=slow_render, event_script=script, pace=True)
-    loop = play.PlayLoop(toy_stepper(), 1)  # no key held: the toy times out at step 60
+    window = window_lib.Window("toy", render_fn=slow_render, event_script=script, pace=True)
+    loop = play_loop.PlayLoop(toy_stepper(), 1)  # no key held: the toy times out at step 60
     try:
-        window.run(loop, play.KeyboardSource("lunar"), max_frames=400)
+        window.run(loop, window_lib.KeyboardSource("lunar"), max_frames=400)
     finally:
         window.close()
     assert loop.outcomes[0].timeout and loop.outcomes[0].steps == 60
     drawn, skipped = len(window.timer.frames), window.timer.skipped_draws
     assert drawn + skipped == 60
     assert skipped >= 10  # without skipping every step would wait for a 30 ms draw
-    assert skipped <= play.MAX_SKIPPED_DRAWS * drawn
+    assert skipped <= play_loop.MAX_SKIPPED_DRAWS * drawn
 
 
 def test_calibration_through_the_window_writes_the_mapping(tmp_path):
@@ -408,9 +414,11 @@ def test_calibration_through_the_window_writes_the_mapping(tmp_path):
                 joy.axes[axis] = value
         return []
 
-    window = play.Window("lunar_lander", render_fn=toy_render, pace=False, event_source=person)
+    window = window_lib.Window(
+        "lunar_lander", render_fn=toy_render, pace=False, event_source=person
+    )
     try:
-        mapping = play.run_calibration(window, "lunar", joy, tmp_path / "pad.yaml")
+        mapping = window_lib.run_calibration(window, "lunar", joy, tmp_path / "pad.yaml")
     finally:
         window.close()
     assert [(b.name, b.axis, b.invert) for b in mapping.bindings] == [
@@ -428,9 +436,9 @@ def test_copilot_for_another_world_is_refused_before_compiling(tmp_path):
     if not pt.exists():
         pytest.skip(f"released copilot not found at {pt} (../shared is absent)")
     with pytest.raises(ValueError, match="drone"):
-        play.load_copilot_spec(str(pt), "drone_reacher")
+        play_loop.load_copilot_spec(str(pt), "drone_reacher")
     with pytest.raises(FileNotFoundError, match="no such file"):
-        play.load_copilot_spec(str(tmp_path / "absent.pt"), "lunar_lander")
-    assert play.load_copilot_spec("none", "lunar_lander") is None
-    copilot = play.load_copilot_spec(str(pt), "lunar_lander")
+        play_loop.load_copilot_spec(str(tmp_path / "absent.pt"), "lunar_lander")
+    assert play_loop.load_copilot_spec("none", "lunar_lander") is None
+    copilot = play_loop.load_copilot_spec(str(pt), "lunar_lander")
     assert copilot.params.full_obs and copilot.params.action_size == 2

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rsajax.interop.rsa import obs_stats_of_checkpoint, read_checkpoint
-from rsajax.pilots import obs_normalisation
+from rsajax.io.release import obs_stats_of_checkpoint, read_checkpoint
+from rsajax.pilots.surrogates import obs_normalisation
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 TRACES = SHARED / "box2d_traces" / "traces.npz"

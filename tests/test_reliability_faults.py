@@ -20,10 +20,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rsajax import checkpoint as ckpt
 from rsajax import config as C
-from rsajax import crppo, train
+from rsajax import train
 from rsajax.envs import affine
+from rsajax.io import checkpoints as ckpt
+from rsajax.training import crppo, driver
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from tiny_affine import TINY_AFFINE  # noqa: E402
@@ -150,7 +151,7 @@ def test_disk_full_during_a_checkpoint_keeps_the_last_good_one(tmp_path, monkeyp
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("done") / "run"
-    _, code = train.run(tiny("total_steps=128"), run_dir)
+    _, code = driver.run(tiny("total_steps=128"), run_dir)
     assert code == 0
     return run_dir
 
@@ -261,7 +262,7 @@ def test_nan_from_the_world_stops_with_exit_3(tmp_path, monkeypatch, capsys, fie
     err = capsys.readouterr().err
     assert "non-finite" in err and "update 3" in err and "env step 192" in err
     named = err.split("non-finite ", 1)[1].split(" ", 1)[0]
-    assert named in train.LOSS_METRICS + ("lambda", "grad_norm")
+    assert named in driver.LOSS_METRICS + ("lambda", "grad_norm")
     assert "update_00000002" in err  # the message points at the last good checkpoint
     assert ckpt.latest(run_dir / "checkpoints").name == "update_00000002"
     assert updates_in_metrics(run_dir) == [1, 2]

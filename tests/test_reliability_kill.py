@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rsajax import checkpoint as ckpt
+from rsajax.io import checkpoints as ckpt
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from tiny_affine import TINY_AFFINE  # noqa: E402
@@ -48,7 +48,7 @@ N_UPDATES = 8
 
 WRAPPER = r"""
 import os, sys, time
-import rsajax.checkpoint as ck
+from rsajax.io import checkpoints as ck
 pre = float(os.environ.get("RELIABILITY_PRE_SAVE_SLEEP", "0"))
 mid = float(os.environ.get("RELIABILITY_MID_SAVE_SLEEP", "0"))
 real_save, real_checkpointer = ck.save, ck._checkpointer

@@ -19,9 +19,9 @@ import jax
 import numpy as np
 import pytest
 
-from rsajax import checkpoint as ckpt
 from rsajax import config as C
-from rsajax import train
+from rsajax.io import checkpoints as ckpt
+from rsajax.training import driver
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from tiny_affine import TINY_AFFINE  # noqa: E402
@@ -45,8 +45,8 @@ def metric_rows(run_dir: Path) -> list[dict]:
 
 def test_same_seed_gives_bitwise_identical_runs(tmp_path):
     config = C.load(None, TINY)
-    a, code_a = train.run(config, tmp_path / "a")
-    b, code_b = train.run(config, tmp_path / "b")
+    a, code_a = driver.run(config, tmp_path / "a")
+    b, code_b = driver.run(config, tmp_path / "b")
     assert code_a == code_b == 0
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         assert np.array_equal(np.asarray(x), np.asarray(y))
@@ -56,13 +56,13 @@ def test_same_seed_gives_bitwise_identical_runs(tmp_path):
     meta_b = ckpt.read_meta(ckpt.latest(tmp_path / "b" / "checkpoints"))
     assert meta_a["sha256"] == meta_b["sha256"]
     # another seed changes the numbers: the comparison above can fail
-    c, _ = train.run(C.load(None, TINY + ["seed=1"]), tmp_path / "c")
+    c, _ = driver.run(C.load(None, TINY + ["seed=1"]), tmp_path / "c")
     assert metric_rows(tmp_path / "c") != rows_a
     assert ckpt.read_meta(ckpt.latest(tmp_path / "c" / "checkpoints"))["sha256"] != meta_a["sha256"]
 
 
 def test_checkpoints_record_versions_and_commit(tmp_path):
-    train.run(C.load(None, TINY + ["total_steps=64"]), tmp_path / "r")
+    driver.run(C.load(None, TINY + ["total_steps=64"]), tmp_path / "r")
     last = ckpt.latest(tmp_path / "r" / "checkpoints")
     meta = ckpt.read_meta(last)
     for name in ("jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "numpy"):

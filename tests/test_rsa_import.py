@@ -1,4 +1,4 @@
-"""The restricted torch-checkpoint reader and the release loaders (rsajax.interop.rsa).
+"""The restricted torch-checkpoint reader and the release loaders (rsajax.io.release).
 
 References: plain numpy forward passes of the raw torch weights (y = x @ W.T + b), files
 written here in torch's own two layouts (legacy stream and zip) through stand-in `torch`
@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rsajax.interop import rsa
-from rsajax.interop.rsa import CheckpointError
+from rsajax.io import release as rsa
+from rsajax.io.release import CheckpointError
 
 SHARED = Path(__file__).parents[2] / "shared"
 RELEASE = SHARED / "rsa_release"
@@ -305,7 +305,7 @@ def test_bc_files_key_sets_and_forward(pattern):
         }
         assert state["fc1.weight"].shape == (128, n_in) and state["fc1.weight"].dtype == np.float32
         params = rsa.load_bc_pilot(path)
-        from rsajax.networks import GaussianPolicy
+        from rsajax.models.networks import GaussianPolicy
 
         x = inputs(n_in, seed=len(str(path)))
         mean, log_std = GaussianPolicy(n_act).apply(params, x)
@@ -319,7 +319,7 @@ def test_bc_files_key_sets_and_forward(pattern):
 
 @needs_release
 def test_lunar_expert_forward():
-    from rsajax.networks import TanhPolicy
+    from rsajax.models.networks import TanhPolicy
 
     path = RELEASE / LUNAR_EXPERT
     ckpt = rsa.read_checkpoint(path)
@@ -338,7 +338,7 @@ def test_lunar_expert_forward():
 
 @needs_release
 def test_drone_expert_forward():
-    from rsajax.networks import GaussianPolicy, ValueNet
+    from rsajax.models.networks import GaussianPolicy, ValueNet
 
     path = RELEASE / DRONE_EXPERT
     state = rsa.read_checkpoint(path)["pi"]
@@ -355,7 +355,7 @@ def test_drone_expert_forward():
 @needs_release
 @pytest.mark.parametrize("world", ["lunar", "drone"])
 def test_copilot_forward_and_lambda(world):
-    from rsajax.networks import GaussianPolicy, ValueNet
+    from rsajax.models.networks import GaussianPolicy, ValueNet
 
     path = RELEASE / COPILOTS[world]
     ckpt = rsa.read_checkpoint(path)
@@ -419,7 +419,7 @@ def test_zip_with_other_record_prefix(tmp_path):
 
 
 def test_written_bc_file_loads_and_matches_numpy(tmp_path):
-    from rsajax.networks import GaussianPolicy
+    from rsajax.models.networks import GaussianPolicy
 
     state = bc_state(15, 4)
     path = write_torch_file(tmp_path / "bc.pt", {"model": as_fake(state)}, fmt="legacy")
@@ -578,7 +578,7 @@ def test_hostile_payload_is_live_under_plain_pickle(tmp_path):
 
 
 # ----------------------------------------------------------------------------------------
-# Converted model files (rsajax.convert, rsajax.checkpoint_io)
+# Converted model files (rsajax.convert, rsajax.io.model_files)
 
 
 def trees_equal(a, b):
@@ -595,8 +595,9 @@ def trees_equal(a, b):
 def test_convert_release_round_trip(tmp_path):
     import json
 
-    from rsajax import pilots
-    from rsajax.convert import ConvertError, main
+    from rsajax.convert import main
+    from rsajax.io.convert import ConvertError
+    from rsajax.pilots import surrogates as pilots
 
     dst = tmp_path / "models"
     assert main([str(RELEASE), str(dst)]) == 0
@@ -629,7 +630,7 @@ def test_convert_release_round_trip(tmp_path):
     # Nothing is overwritten.
     assert main([str(RELEASE), str(dst)]) == 1
     with pytest.raises(ConvertError, match="refusing to overwrite"):
-        from rsajax.convert import convert_release
+        from rsajax.io.convert import convert_release
 
         convert_release(RELEASE, dst)
     # A converted file of one kind is not accepted as another.
@@ -638,7 +639,7 @@ def test_convert_release_round_trip(tmp_path):
 
 
 def test_convert_refuses_a_folder_without_models(tmp_path):
-    from rsajax.convert import ConvertError, convert_release
+    from rsajax.io.convert import ConvertError, convert_release
 
     (tmp_path / "src").mkdir()
     with pytest.raises(ConvertError, match="no release models"):
@@ -647,7 +648,7 @@ def test_convert_refuses_a_folder_without_models(tmp_path):
 
 
 def test_model_file_format_checks(tmp_path):
-    from rsajax.checkpoint_io import ModelFileError, load_model, save_model
+    from rsajax.io.model_files import ModelFileError, load_model, save_model
 
     params = {
         "params": {"fc1": {"kernel": np.ones((2, 3), np.float32), "bias": np.zeros(3, np.float32)}}

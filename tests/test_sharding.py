@@ -20,7 +20,7 @@ import pytest
 from tiny_affine import TINY_AFFINE
 
 from rsajax import config as C
-from rsajax import crppo
+from rsajax.training import crppo
 
 # 14 updates: 2 of value-only warm-up, then policy updates with lambda frozen, from
 # update 4 (192 env steps) lambda updates too, and in update 13 the episodes reach the
@@ -32,7 +32,8 @@ import json, sys
 import jax
 import jax.numpy as jnp
 import numpy as np
-from rsajax import config as C, crppo
+from rsajax import config as C
+from rsajax.training import crppo
 
 overrides = json.loads(sys.argv[1])
 assert jax.device_count() == 2, jax.devices()

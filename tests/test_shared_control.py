@@ -1,9 +1,9 @@
-"""rsajax.shared_control: the clip-and-step that training, evaluation and play share."""
+"""rsajax.models.shared_control: the clip-and-step that training, evaluation and play share."""
 
 import jax.numpy as jnp
 import numpy as np
 
-from rsajax import shared_control
+from rsajax.models import shared_control
 
 
 def _echo(state, applied):

@@ -1,4 +1,4 @@
-"""Rates and intervals of rsajax.stats against closed forms, hand values and scipy."""
+"""Rates and intervals of rsajax.evaluation.stats against closed forms, hand values and scipy."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from rsajax import stats
+from rsajax.evaluation import stats
 
 
 def test_normal_quantile_95():

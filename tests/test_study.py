@@ -14,7 +14,11 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from rsajax import play, study
+from rsajax import study
+from rsajax.human import play_loop
+from rsajax.human import study_analysis as analysis
+from rsajax.human import study_protocol as protocol
+from rsajax.human import window as window_lib
 
 pygame = pytest.importorskip("pygame")
 
@@ -28,14 +32,14 @@ SECRETS = ("learned", "placebo", "residual", "a_r", "push", "gain", "sham", "rea
 
 
 def test_participant_number_and_assignment_formula():
-    assert study.participant_number("P07") == 7
-    assert study.participant_number("p-12") == 12
-    assert study.participant_number("anna") == int(
+    assert protocol.participant_number("P07") == 7
+    assert protocol.participant_number("p-12") == 12
+    assert protocol.participant_number("anna") == int(
         __import__("hashlib").sha256(b"anna").hexdigest()[:8], 16
     )
     with pytest.raises(ValueError, match="participant id"):
-        study.participant_number("../x")
-    a = study.assignment("P05", TASKS)  # n = 5: order (5 // 2) % 2 = 0, task 0 learned if odd+0
+        protocol.participant_number("../x")
+    a = protocol.assignment("P05", TASKS)  # n = 5: order (5 // 2) % 2 = 0, task 0 learned if odd+0
     assert a["task_order"] == list(TASKS)
     assert a["labels"]["lunar_lander"] == {"A": "placebo", "B": "learned"}  # 5 + 0 odd
     assert a["labels"]["lunar_reacher"] == {"A": "learned", "B": "placebo"}  # 5 + 1 even
@@ -44,7 +48,7 @@ def test_participant_number_and_assignment_formula():
 def test_counterbalancing_is_balanced_over_four_participants():
     orders, first = Counter(), Counter()
     for n in range(8):
-        a = study.assignment(f"P{n:02d}", TASKS)
+        a = protocol.assignment(f"P{n:02d}", TASKS)
         orders[tuple(a["task_order"])] += 1
         for task in TASKS:
             first[(task, a["labels"][task]["A"])] += 1
@@ -55,8 +59,8 @@ def test_counterbalancing_is_balanced_over_four_participants():
 
 
 def test_plan_follows_the_protocol():
-    a = study.assignment("P02", TASKS)
-    plan = study.make_plan(a)
+    a = protocol.assignment("P02", TASKS)
+    plan = protocol.make_plan(a)
     per_task = [b for b in plan if b.task == a["task_order"][0]]
     assert [(b.name, b.n_episodes, b.optional) for b in per_task] == [
         ("practice_alone", 10, False),
@@ -134,11 +138,11 @@ def _run_session(tmp_path, participant="P01", person=None, capsys=None, practice
     world = ToyWorld()
 
     def make_stepper(task):
-        return play.Stepper(
+        return play_loop.Stepper(
             task, PushCopilot([1.5, 0.0]), 0, world=world, params=world.default_params()
         )
 
-    window = play.Window(
+    window = window_lib.Window(
         "lunar_lander",
         render_fn=toy_render,
         caption="rsajax study",
@@ -149,7 +153,7 @@ def _run_session(tmp_path, participant="P01", person=None, capsys=None, practice
     original_draw = window.draw
 
     def draw(view, params):  # the participant watches outcome messages
-        if view.phase is play.Phase.ENDED and person.label in view.hud:
+        if view.phase is play_loop.Phase.ENDED and person.label in view.hud:
             person.results[person.label].append(
                 view.message.startswith(("Landed!", "Target reached!"))
             )
@@ -158,7 +162,7 @@ def _run_session(tmp_path, participant="P01", person=None, capsys=None, practice
     window.draw = draw
     said: list[str] = []
     try:
-        finished = study.run_study(
+        finished = protocol.run_study(
             participant,
             tmp_path,
             TASKS,
@@ -183,9 +187,9 @@ def test_blinded_session_logs_hidden_identity_and_shows_none(tmp_path):
     assert "copilot a" in shown and "copilot b" in shown
 
     folder = tmp_path / "P01"
-    episodes = study.read_jsonl(folder / "episodes.jsonl")
+    episodes = protocol.read_jsonl(folder / "episodes.jsonl")
     a = json.loads((folder / "assignment.json").read_text())
-    assert a["labels"] == study.assignment("P01", TASKS)["labels"]
+    assert a["labels"] == protocol.assignment("P01", TASKS)["labels"]
     counts = Counter((e["task"], e["block"]) for e in episodes)
     first, second = a["task_order"]
     assert counts[(first, "practice_alone_extra")] == 2  # asked for more in task 1 only
@@ -200,57 +204,57 @@ def test_blinded_session_logs_hidden_identity_and_shows_none(tmp_path):
     alone = [e for e in episodes if e["condition"] == "none"]
     assert alone and all(e["crash"] for e in alone)
 
-    answers = study.read_jsonl(folder / "questionnaire.jsonl")
+    answers = protocol.read_jsonl(folder / "questionnaire.jsonl")
     assert len(answers) == len(TASKS) * (2 * 5 + 5)
     for r in answers:
         if r["kind"] == "absolute":
             assert r["response"] == (5 if r["condition"] == "learned" else 2)
         else:  # the participant preferred whichever copilot flew better: the learned one
-            assert study.comparative_preference(r) == 2
+            assert analysis.comparative_preference(r) == 2
 
 
 def test_resume_continues_without_repeating(tmp_path):
     # quit early in the first block (after the participant has flown a little)
     finished, *_ = _run_session(tmp_path, person=Participant(quit_after_frames=16))
     assert not finished
-    events = study.read_jsonl(tmp_path / "P01" / "events.jsonl")
+    events = protocol.read_jsonl(tmp_path / "P01" / "events.jsonl")
     assert [e["event"] for e in events] == ["session_start", "quit"]
-    before = study.read_jsonl(tmp_path / "P01" / "episodes.jsonl")
+    before = protocol.read_jsonl(tmp_path / "P01" / "episodes.jsonl")
     assert 0 < len(before) < 2  # stopped inside the first block
     finished, *_ = _run_session(tmp_path)
     assert finished
-    episodes = study.read_jsonl(tmp_path / "P01" / "episodes.jsonl")
+    episodes = protocol.read_jsonl(tmp_path / "P01" / "episodes.jsonl")
     counts = Counter((e["task"], e["block"]) for e in episodes)
-    assert counts[(study.assignment("P01", TASKS)["task_order"][0], "practice_alone")] == 2
+    assert counts[(protocol.assignment("P01", TASKS)["task_order"][0], "practice_alone")] == 2
     assert episodes[: len(before)] == before  # append-only
     n = len(episodes)
     finished, text, *_ = _run_session(tmp_path)  # everything done: nothing is flown again
-    assert finished and len(study.read_jsonl(tmp_path / "P01" / "episodes.jsonl")) == n
+    assert finished and len(protocol.read_jsonl(tmp_path / "P01" / "episodes.jsonl")) == n
     assert not any("Press a key 1-5" in t for t in text)
 
 
 def test_terminal_questions_are_validated_and_blind():
     printed, answers = [], iter(["7", "x", "4"])
-    asker = study.TerminalAsker(input_fn=lambda prompt: next(answers), print_fn=printed.append)
-    lines = study._likert_lines(
-        "Lunar Lander: Copilot B", "Copilot B was helpful.", study.ABSOLUTE_SCALE
+    asker = protocol.TerminalAsker(input_fn=lambda prompt: next(answers), print_fn=printed.append)
+    lines = protocol._likert_lines(
+        "Lunar Lander: Copilot B", "Copilot B was helpful.", protocol.ABSOLUTE_SCALE
     )
-    assert asker.ask(lines, study._DIGITS) == 4
+    assert asker.ask(lines, protocol._DIGITS) == 4
     assert sum("please answer" in p for p in printed) == 2
     assert not any(s in " ".join(printed).lower() for s in SECRETS)
 
 
 def test_jsonl_truncated_last_line_is_skipped_but_corruption_elsewhere_is_an_error(tmp_path):
     path = tmp_path / "log.jsonl"
-    study.append_jsonl(path, {"a": 1})
-    study.append_jsonl(path, {"a": 2})
+    protocol.append_jsonl(path, {"a": 1})
+    protocol.append_jsonl(path, {"a": 2})
     with open(path, "a") as f:
         f.write('{"a": 3')  # a crash mid-write
     with pytest.warns(UserWarning, match="truncated"):
-        assert study.read_jsonl(path) == [{"a": 1}, {"a": 2}]
+        assert protocol.read_jsonl(path) == [{"a": 1}, {"a": 2}]
     path.write_text('{"a": 1}\nnot json\n{"a": 2}\n')
     with pytest.raises(ValueError, match="log.jsonl:2"):
-        study.read_jsonl(path)
+        protocol.read_jsonl(path)
 
 
 # ----------------------------------------------------------------------------- analysis
@@ -261,10 +265,10 @@ def _planted_study(tmp_path):
     rng = np.random.default_rng(1)
     planted = {}
     for i, pid in enumerate(["P00", "P01", "P02", "P03"]):
-        a = study.assignment(pid, ("lunar_lander",))
-        person = study._Participant(tmp_path, pid, a, {})
+        a = protocol.assignment(pid, ("lunar_lander",))
+        person = protocol.Participant(tmp_path, pid, a, {})
         k_learned, k_placebo = 14 + i, 5 + i  # successes out of 20
-        for block in study.make_plan(a, 10, 20):
+        for block in protocol.make_plan(a, 10, 20):
             if not block.scored:
                 continue
             k = k_learned if block.condition == "learned" else k_placebo
@@ -288,7 +292,7 @@ def _planted_study(tmp_path):
                         "steps": 100,
                     }
                 )
-            for j, (item, _) in enumerate(study.ABSOLUTE_ITEMS):
+            for j, (item, _) in enumerate(protocol.ABSOLUTE_ITEMS):
                 r = (4 + (i + j) % 2) if block.condition == "learned" else (2 + (i * j) % 3)
                 planted[(pid, block.condition, item)] = r
                 person.log_answer(
@@ -304,7 +308,7 @@ def _planted_study(tmp_path):
                 )
             if block.copilot_label == "B":
                 ca = a["labels"]["lunar_lander"]["A"]
-                for j, (item, _) in enumerate(study.COMPARATIVE_ITEMS):
+                for j, (item, _) in enumerate(protocol.COMPARATIVE_ITEMS):
                     pref = [2, 1, 0, -1, 2][(i + j) % 5] if j != 0 else 1  # item 0: all prefer
                     planted[(pid, "pref", item)] = pref
                     r = 3 - pref if ca == "learned" else 3 + pref
@@ -332,7 +336,7 @@ def _welch_by_hand(x, y):
 
 def test_analysis_matches_scipy_and_planted_effects(tmp_path):
     planted = _planted_study(tmp_path)
-    res = study.analyze(tmp_path)
+    res = analysis.analyze(tmp_path)
     rows = {r["participant"]: r for r in res["per_participant"]}
     assert set(rows) == {"P00", "P01", "P02", "P03"}
     for i, pid in enumerate(sorted(rows)):
@@ -377,7 +381,7 @@ def test_analysis_matches_scipy_and_planted_effects(tmp_path):
 
 
 def test_analysis_of_a_synthetic_study_recovers_its_effects(tmp_path):
-    study.synthesize(
+    analysis.synthesize(
         tmp_path,
         n_participants=8,
         success={"learned": 0.8, "placebo": 0.2},
@@ -385,7 +389,7 @@ def test_analysis_of_a_synthetic_study_recovers_its_effects(tmp_path):
         likert_shift=2.0,
         seed=3,
     )
-    res = study.analyze(tmp_path)
+    res = analysis.analyze(tmp_path)
     learned = [r["learned"]["success_rate"] for r in res["per_participant"]]
     placebo = [r["placebo"]["success_rate"] for r in res["per_participant"]]
     # 16 participant-task pairs of 20 episodes: the means are within ~3 standard errors
@@ -398,10 +402,10 @@ def test_analysis_of_a_synthetic_study_recovers_its_effects(tmp_path):
 
 def test_analysis_errors_name_the_folder(tmp_path):
     with pytest.raises(FileNotFoundError, match="does not exist"):
-        study.analyze(tmp_path / "absent")
+        analysis.analyze(tmp_path / "absent")
     (tmp_path / "P1").mkdir()
     with pytest.raises(ValueError, match="no episodes.jsonl"):
-        study.analyze(tmp_path)
+        analysis.analyze(tmp_path)
 
 
 def test_copilot_specs_per_task_or_family():

@@ -10,9 +10,11 @@ import pytest
 import yaml
 
 from rsajax import config as C
-from rsajax import crppo, sweep
-from rsajax.checkpoint_io import load_model
-from rsajax.export import ExportError
+from rsajax import sweep
+from rsajax.io.model_files import load_model
+from rsajax.training import crppo, run_folder
+from rsajax.training import sweep as sweep_lib
+from rsajax.training.export import ExportError
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from tiny_affine import TINY_AFFINE  # noqa: E402
@@ -95,7 +97,7 @@ def test_sweep_members_with_a_reset_pool_equal_their_runs_alone(tmp_path):
 
 def _check_members_equal_runs_alone(tmp_path, members):
     _, runs = C.load_sweep(_sweep_file(tmp_path, seeds=(0,), **members))
-    trainer = sweep.make_sweep_trainer(runs)
+    trainer = sweep_lib.make_sweep_trainer(runs)
     assert trainer.pilot_index == [0, 1]
     n = trainer.n_updates
     state, metrics = trainer.run_chunk(trainer.init(trainer.keys()), n)
@@ -128,7 +130,7 @@ def _check_members_equal_runs_alone(tmp_path, members):
 def test_sweep_cli_writes_a_run_folder_per_member_and_resumes_equal(tmp_path, capsys):
     path = _sweep_file(tmp_path, seeds=(0,), **MEMBERS)
     spec, runs = C.load_sweep(path)
-    full, code = sweep.run_sweep(spec, runs, tmp_path / "full")
+    full, code = sweep_lib.run_sweep(spec, runs, tmp_path / "full")
     assert code == 0
     for name, config in runs:
         folder = tmp_path / "full" / name
@@ -139,18 +141,18 @@ def test_sweep_cli_writes_a_run_folder_per_member_and_resumes_equal(tmp_path, ca
     record = yaml.safe_load((tmp_path / "full" / "sweep.yaml").read_text())
     assert list(record["runs"]) == ["noisy_s0", "laggy_s0"]
 
-    _, code = sweep.run_sweep(spec, runs, tmp_path / "split", max_chunks=2)
+    _, code = sweep_lib.run_sweep(spec, runs, tmp_path / "split", max_chunks=2)
     assert code == 0 and not (tmp_path / "split" / "noisy_s0" / "copilot.npz").exists()
     # a stopped sweep's copilots, exported from its checkpoint, are its state's
-    written = sweep.export_sweep(tmp_path / "split")
+    written = sweep_lib.export_sweep(tmp_path / "split")
     assert written == [tmp_path / "split" / name / "copilot.npz" for name, _ in runs]
     header, trees = load_model(written[1])
     assert header["update"] == 2 and header["config"]["pilot"]["kind"] == "laggy"
     with pytest.raises(ExportError, match="already exist"):
-        sweep.export_sweep(tmp_path / "split")
+        sweep_lib.export_sweep(tmp_path / "split")
     for copilot_file in written:
         copilot_file.unlink()
-    resumed, code = sweep.run_sweep(spec, runs, tmp_path / "split", resume=True)
+    resumed, code = sweep_lib.run_sweep(spec, runs, tmp_path / "split", resume=True)
     assert code == 0
     for x, y in zip(jax.tree.leaves(full), jax.tree.leaves(resumed), strict=True):
         assert np.array_equal(np.asarray(x), np.asarray(y))  # bit for bit
@@ -200,7 +202,7 @@ def test_a_sweep_split_over_two_processes_gives_each_run_its_one_process_result(
     path = _sweep_file(tmp_path, seeds=(0, 1), **MEMBERS)
     one = tmp_path / "one"
     spec, runs = C.load_sweep(path)
-    _, code = sweep.run_sweep(spec, runs, one)
+    _, code = sweep_lib.run_sweep(spec, runs, one)
     assert code == 0
     split = tmp_path / "split"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -233,21 +235,21 @@ def test_a_sweep_split_over_two_processes_gives_each_run_its_one_process_result(
     assert export_main([str(split)]) == 0
     assert all((split / name / "copilot.npz").is_file() for name, _ in runs)
     with pytest.raises(Exception, match="trained by 2 process"):
-        sweep.run_sweep(spec, runs, split, resume=True, part=(0, 3))
+        sweep_lib.run_sweep(spec, runs, split, resume=True, part=(0, 3))
     with pytest.raises(Exception, match="already holds checkpoints"):
-        sweep.run_sweep(spec, runs, split, part=(0, 2))
+        sweep_lib.run_sweep(spec, runs, split, part=(0, 2))
 
 
 def test_part_runs_splits_every_nth_run_and_refuses_bad_counts():
     runs = [(f"r{i}", None) for i in range(5)]
-    assert [n for n, _ in sweep.part_runs(runs, (0, 2))] == ["r0", "r2", "r4"]
-    assert [n for n, _ in sweep.part_runs(runs, (1, 2))] == ["r1", "r3"]
-    assert sweep.part_runs(runs, (0, 1)) == runs
+    assert [n for n, _ in sweep_lib.part_runs(runs, (0, 2))] == ["r0", "r2", "r4"]
+    assert [n for n, _ in sweep_lib.part_runs(runs, (1, 2))] == ["r1", "r3"]
+    assert sweep_lib.part_runs(runs, (0, 1)) == runs
     for bad in ((2, 2), (-1, 2), (0, 0), (0, 6)):
         with pytest.raises(C.ConfigError):
-            sweep.part_runs(runs, bad)
-    assert sweep.checkpoint_dir("RUN").as_posix() == "RUN/checkpoints"
-    assert sweep.checkpoint_dir("RUN", (1, 3)).as_posix() == "RUN/checkpoints/part_1_of_3"
+            sweep_lib.part_runs(runs, bad)
+    assert run_folder.checkpoint_dir("RUN").as_posix() == "RUN/checkpoints"
+    assert run_folder.checkpoint_dir("RUN", (1, 3)).as_posix() == "RUN/checkpoints/part_1_of_3"
 
 
 @pytest.mark.parametrize(

@@ -10,9 +10,10 @@ import jax
 import numpy as np
 import pytest
 
-from rsajax import checkpoint as ckpt
 from rsajax import config as C
-from rsajax import crppo, train
+from rsajax import train
+from rsajax.io import checkpoints as ckpt
+from rsajax.training import crppo, driver, run_folder
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from tiny_affine import TINY_AFFINE  # noqa: E402
@@ -48,14 +49,14 @@ def _tree_digest(folder):
 
 def test_resume_equals_uninterrupted_run(tmp_path):
     config = tiny()
-    full, code = train.run(config, tmp_path / "full")
+    full, code = driver.run(config, tmp_path / "full")
     assert code == 0 and int(full.update) == 4
-    part, code = train.run(config, tmp_path / "split", max_chunks=2)
+    part, code = driver.run(config, tmp_path / "split", max_chunks=2)
     assert code == 0 and int(part.update) == 2
     # a metric line written after the last checkpoint (a crash between them) is dropped
     with (tmp_path / "split" / "metrics.jsonl").open("a") as f:
         f.write(json.dumps({"update": 3, "stale": True}) + "\n")
-    resumed, code = train.run(config, tmp_path / "split", resume=True)
+    resumed, code = driver.run(config, tmp_path / "split", resume=True)
     assert code == 0 and int(resumed.update) == 4
     a, b = jax.tree.leaves(full), jax.tree.leaves(resumed)
     assert len(a) == len(b)
@@ -71,13 +72,13 @@ def test_resume_equals_uninterrupted_run(tmp_path):
 
 def test_resume_refuses_other_config_and_corruption(tmp_path):
     config = tiny("total_steps=64")
-    train.run(config, tmp_path / "r")
+    driver.run(config, tmp_path / "r")
     ckpt_dir = tmp_path / "r" / "checkpoints"
     before = _tree_digest(ckpt_dir)
     with pytest.raises(ckpt.CheckpointError, match="ppo.lr"):
-        train.run(tiny("total_steps=128", "ppo.lr=3e-4"), tmp_path / "r", resume=True)
+        driver.run(tiny("total_steps=128", "ppo.lr=3e-4"), tmp_path / "r", resume=True)
     with pytest.raises(ckpt.CheckpointError, match="--resume"):
-        train.run(config, tmp_path / "r")  # not resuming into a folder with checkpoints
+        driver.run(config, tmp_path / "r")  # not resuming into a folder with checkpoints
     assert _tree_digest(ckpt_dir) == before
     # damage the saved state: one flipped byte in the largest data file
     latest = ckpt.latest(ckpt_dir)
@@ -88,7 +89,7 @@ def test_resume_refuses_other_config_and_corruption(tmp_path):
     data.write_bytes(bytes(raw))
     damaged = _tree_digest(ckpt_dir)
     with pytest.raises(ckpt.CheckpointError, match=str(latest.name)):
-        train.run(tiny("total_steps=128"), tmp_path / "r", resume=True)
+        driver.run(tiny("total_steps=128"), tmp_path / "r", resume=True)
     assert _tree_digest(ckpt_dir) == damaged  # left untouched
     assert main_code(["--run-dir", str(tmp_path / "r"), "--resume", *sets("total_steps=128")]) == 4
 
@@ -96,16 +97,16 @@ def test_resume_refuses_other_config_and_corruption(tmp_path):
 def test_resume_reads_a_checkpoint_older_than_a_config_field(tmp_path):
     # a checkpoint written before a field existed resumes when the field has its default
     config = tiny("total_steps=64")
-    train.run(config, tmp_path / "r")
+    driver.run(config, tmp_path / "r")
     meta_path = ckpt.latest(tmp_path / "r" / "checkpoints") / "meta.json"
     meta = json.loads(meta_path.read_text())
     assert meta["config"]["env"].pop("stagger_start") is False
     meta_path.write_text(json.dumps(meta))
-    state, code = train.run(tiny("total_steps=128"), tmp_path / "r", resume=True)
+    state, code = driver.run(tiny("total_steps=128"), tmp_path / "r", resume=True)
     assert code == 0 and int(state.update) == 2
     # but not when the new field is set to something else than its default
     with pytest.raises(ckpt.CheckpointError, match="env.stagger_start"):
-        train.run(tiny("total_steps=192", "env.stagger_start=true"), tmp_path / "r", resume=True)
+        driver.run(tiny("total_steps=192", "env.stagger_start=true"), tmp_path / "r", resume=True)
 
 
 def sets(*extra):
@@ -132,7 +133,7 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypatch, ca
         return state, metrics
 
     monkeypatch.setattr(crppo, "make_trainer", lambda c: real._replace(run_chunk=poisoned_chunk))
-    state, code = train.run(config, tmp_path / "nan")
+    state, code = driver.run(config, tmp_path / "nan")
     assert code == 3 and int(state.update) == 2
     err = capsys.readouterr().err
     assert "value_loss" in err and "update 3" in err
@@ -151,7 +152,7 @@ def test_sigint_saves_and_exits(tmp_path, monkeypatch):
         return out
 
     monkeypatch.setattr(crppo, "make_trainer", lambda c: real._replace(run_chunk=interrupted_chunk))
-    state, code = train.run(config, tmp_path / "int")
+    state, code = driver.run(config, tmp_path / "int")
     assert code == 130 and int(state.update) == 1
     assert ckpt.latest(tmp_path / "int" / "checkpoints").name == "update_00000001"
 
@@ -221,18 +222,22 @@ def test_best_feasible_candidate_rules():
         }
 
     # episode-weighted: (3 x -40 + 1 x -60) / 4 = -45 >= d = -50, though one update missed
-    best = train.best_feasible_candidate(chunk([-40.0, -60.0], [3, 1], [0.2, 0.4]), -50.0)
+    best = run_folder.best_feasible_candidate(chunk([-40.0, -60.0], [3, 1], [0.2, 0.4]), -50.0)
     assert best["update"] == 8 and best["env_steps"] == 512 and best["episodes"] == 4
     assert best["constraint_return"] == pytest.approx(-45.0)
     assert best["residual_norm"] == pytest.approx(0.3)
     assert best["crash_rate"] == pytest.approx(0.125) and best["lambda"] == pytest.approx(2.5)
     assert best["constraint_margin"] == pytest.approx(-0.1)  # recorded, not the test
     # (1 x -40 + 3 x -60) / 4 = -55 < -50
-    assert train.best_feasible_candidate(chunk([-40.0, -60.0], [1, 3], [0.2, 0.4]), -50.0) is None
-    assert train.best_feasible_candidate(chunk([0.0, 0.0], [0, 0], [0.2, 0.4]), -50.0) is None
-    assert train.best_feasible_candidate(chunk([np.nan, -1.0], [1, 1], [0.2, 0.4]), -50.0) is None
+    assert (
+        run_folder.best_feasible_candidate(chunk([-40.0, -60.0], [1, 3], [0.2, 0.4]), -50.0) is None
+    )
+    assert run_folder.best_feasible_candidate(chunk([0.0, 0.0], [0, 0], [0.2, 0.4]), -50.0) is None
+    assert (
+        run_folder.best_feasible_candidate(chunk([np.nan, -1.0], [1, 1], [0.2, 0.4]), -50.0) is None
+    )
     warm = chunk([-1.0, -1.0], [5, 5], [0.0, 0.0], warmup=1.0)
-    assert train.best_feasible_candidate(warm, -50.0) is None
+    assert run_folder.best_feasible_candidate(warm, -50.0) is None
 
 
 def _scripted_constraint_run(monkeypatch, script):
@@ -259,8 +264,8 @@ def _scripted_constraint_run(monkeypatch, script):
 def test_best_feasible_copilot_is_the_least_residual_chunk_that_met_the_constraint(
     tmp_path, monkeypatch
 ):
-    from rsajax import copilot as copilot_lib
-    from rsajax.checkpoint_io import load_model
+    from rsajax.io.model_files import load_model
+    from rsajax.models import copilot as copilot_lib
 
     # updates 1-2 are warm-up (never chosen, though "met" with no residual); 4 has the
     # least residual but misses the constraint; 5 beats 3; 6 does not beat 5
@@ -268,12 +273,12 @@ def test_best_feasible_copilot_is_the_least_residual_chunk_that_met_the_constrai
               5: (100.0, 0.3), 6: (140.0, 0.35)}  # fmt: skip
     config = _scripted_constraint_run(monkeypatch, script)
     full = tmp_path / "full"
-    state, code = train.run(config, full)
+    state, code = driver.run(config, full)
     assert code == 0 and int(state.update) == 6
-    best = json.loads((full / train.BEST_FEASIBLE_FILE).read_text())
+    best = json.loads((full / run_folder.BEST_FEASIBLE_FILE).read_text())
     assert best["update"] == 5 and best["residual_norm"] == pytest.approx(0.3)
     assert best["constraint_return"] == pytest.approx(100.0) and best["episodes"] == 5
-    header, trees = load_model(full / train.BEST_COPILOT_FILE, kind="copilot")
+    header, trees = load_model(full / run_folder.BEST_COPILOT_FILE, kind="copilot")
     assert header["selected"] == "best_feasible" and header["update"] == 5
     # the file holds the copilot as it was after update 5, not the final one
     at5 = ckpt.latest(full / "checkpoints").parent / "update_00000005"
@@ -290,22 +295,24 @@ def test_best_feasible_copilot_is_the_least_residual_chunk_that_met_the_constrai
 
     # stopped after update 4 and resumed: the same choice, from the record kept on disk
     split = tmp_path / "split"
-    train.run(config, split, max_chunks=4)
-    assert json.loads((split / train.BEST_FEASIBLE_FILE).read_text())["update"] == 3
-    train.run(config, split, resume=True)
-    assert json.loads((split / train.BEST_FEASIBLE_FILE).read_text()) == best
+    driver.run(config, split, max_chunks=4)
+    assert json.loads((split / run_folder.BEST_FEASIBLE_FILE).read_text())["update"] == 3
+    driver.run(config, split, resume=True)
+    assert json.loads((split / run_folder.BEST_FEASIBLE_FILE).read_text()) == best
 
     # a damaged record is refused on resume, naming it, and nothing is touched
-    (split / train.BEST_FEASIBLE_FILE).write_text("{not json")
-    kept = {name: (split / name).read_bytes() for name in (train.BEST_COPILOT_FILE, "config.yaml")}
+    (split / run_folder.BEST_FEASIBLE_FILE).write_text("{not json")
+    kept = {
+        name: (split / name).read_bytes() for name in (run_folder.BEST_COPILOT_FILE, "config.yaml")
+    }
     with pytest.raises(ckpt.CheckpointError, match="best_feasible.json"):
-        train.run(tiny("total_steps=448", "log.keep_checkpoints=6"), split, resume=True)
+        driver.run(tiny("total_steps=448", "log.keep_checkpoints=6"), split, resume=True)
     assert {name: (split / name).read_bytes() for name in kept} == kept
 
 
 def test_no_best_feasible_copilot_when_the_constraint_is_never_met(tmp_path, monkeypatch):
     config = _scripted_constraint_run(monkeypatch, {u: (99.9, 0.1) for u in range(1, 7)})
-    state, code = train.run(config, tmp_path / "r")
+    state, code = driver.run(config, tmp_path / "r")
     assert code == 0 and (tmp_path / "r" / "copilot.npz").is_file()
-    assert not (tmp_path / "r" / train.BEST_COPILOT_FILE).exists()
-    assert not (tmp_path / "r" / train.BEST_FEASIBLE_FILE).exists()
+    assert not (tmp_path / "r" / run_folder.BEST_COPILOT_FILE).exists()
+    assert not (tmp_path / "r" / run_folder.BEST_FEASIBLE_FILE).exists()

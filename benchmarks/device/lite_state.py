@@ -29,11 +29,12 @@ def _trainer_and_record(run_dir: Path):
     import yaml
 
     from rsajax import config as config_lib
-    from rsajax import sweep
+    from rsajax.training import run_folder
+    from rsajax.training import sweep as sweep_lib
 
-    record = yaml.safe_load((run_dir / sweep.SWEEP_FILE).read_text())
+    record = yaml.safe_load((run_dir / run_folder.SWEEP_FILE).read_text())
     runs = [(name, config_lib.from_dict(c)) for name, c in record["runs"].items()]
-    return sweep.make_sweep_trainer(runs), runs, record
+    return sweep_lib.make_sweep_trainer(runs), runs, record
 
 
 def _learned(state):
@@ -43,7 +44,7 @@ def _learned(state):
 def save(run_dir: Path, out: Path) -> None:
     import jax
 
-    from rsajax import checkpoint as ckpt
+    from rsajax.io import checkpoints as ckpt
 
     trainer, runs, _ = _trainer_and_record(run_dir)
     path = ckpt.latest(run_dir / "checkpoints")
@@ -58,7 +59,7 @@ def save(run_dir: Path, out: Path) -> None:
 def restore(run_dir: Path, lite: Path) -> None:
     import jax
 
-    from rsajax import checkpoint as ckpt
+    from rsajax.io import checkpoints as ckpt
 
     trainer, runs, record = _trainer_and_record(run_dir)
     fresh = trainer.init(trainer.keys())

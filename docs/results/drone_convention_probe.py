@@ -10,7 +10,7 @@ docs/results/drone_pilot_action_convention_<world>.json.
     python docs/results/drone_convention_probe.py drone_reacher_paper 1000
 
 An investigation record, not part of the package: it rebuilds the expert from
-`rsajax.pilots` internals to leave out the clip.
+`rsajax.pilots.surrogates` internals to leave out the clip.
 """
 
 from __future__ import annotations
@@ -24,13 +24,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from rsajax import evaluate as ev
-from rsajax import pilots as pl
-from rsajax import stats
 from rsajax.envs import make
-from rsajax.interop.rsa import load_drone_expert
-from rsajax.networks import GaussianPolicy, gaussian_sample
+from rsajax.evaluation import rollout, sources, stats
+from rsajax.io.release import load_drone_expert
+from rsajax.models.networks import GaussianPolicy, gaussian_sample
+from rsajax.pilots import surrogates as pl
 
-EXPERT = ev.DEFAULT_RELEASE / "drone_reacher_agent" / "ckpts" / "010485760.pt"
+EXPERT = sources.DEFAULT_RELEASE / "drone_reacher_agent" / "ckpts" / "010485760.pt"
 
 
 def raw_sample_expert(net) -> pl.Pilot:
@@ -58,19 +58,19 @@ def main(world_name: str, episodes: int) -> dict:
         "noisy raw": pl.noisy(raw),
     }
     # One compile for all pilots and copilots per residual mode (as the matrix does).
-    pilot_union = ev.PilotUnion([ev._named(p, k, "") for k, p in variants.items()])
-    copilot_union = ev.CopilotUnion([None, ev.load_copilot_source("release", world_name)])
+    pilot_union = rollout.PilotUnion([ev._named(p, k, "") for k, p in variants.items()])
+    copilot_union = rollout.CopilotUnion([None, sources.load_copilot_source("release", world_name)])
     out = {}
     for deterministic in (False, True):
         for i, name in enumerate(variants):
-            key = ev.pilot_key(0, name.split()[0])
+            key = sources.pilot_key(0, name.split()[0])
             for j, copilot_name in enumerate(("none", "release sampled")):
                 if deterministic and j == 0:
                     continue  # no copilot: the mode does not matter
                 if deterministic:
                     copilot_name = "release mean"
                 start = time.perf_counter()
-                result = ev.evaluate(
+                result = rollout.evaluate(
                     world,
                     params,
                     pilot_union.select(i),

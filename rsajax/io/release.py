@@ -18,9 +18,9 @@ Two container formats exist, and both are read:
 
 Tensors become numpy arrays honouring storage offset, size, stride and dtype. The loaders
 at the bottom turn the release's state dicts into flax parameter trees of the modules in
-:mod:`rsajax.networks` (dense kernels ``[in, out]`` = torch ``weight.T``), validating every
+:mod:`rsajax.models.networks` (dense kernels ``[in, out]`` = torch ``weight.T``), validating every
 shape, and also accept the project's converted ``.npz`` model files
-(:mod:`rsajax.checkpoint_io`).
+(:mod:`rsajax.io.model_files`).
 """
 
 from __future__ import annotations
@@ -34,6 +34,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from rsajax.io.model_files import ModelFileError, load_model
 
 __all__ = [
     "CheckpointError",
@@ -593,7 +595,6 @@ def _is_model_file(path: Path) -> bool:
 
 
 def _model_file(path: Path, kind: str) -> tuple[dict, dict]:
-    from rsajax.checkpoint_io import ModelFileError, load_model
 
     try:
         return load_model(path, kind)

@@ -1,7 +1,7 @@
 """The paper's networks as flax linen modules.
 
 Parameter names mirror the released PyTorch models so that importing them is a rename and a
-transpose (:mod:`rsajax.interop.rsa`): ``fc1``, ``fc2``, ``fc_mean``, ``fc_logstd`` (Gaussian
+transpose (:mod:`rsajax.io.release`): ``fc1``, ``fc2``, ``fc_mean``, ``fc_logstd`` (Gaussian
 policies), ``vf_fc1``, ``vf_fc2``, ``vf_out`` (value net), ``linear`` (TD3 head). Dense kernels
 are ``[in, out]``, i.e. torch's ``weight.T``; ``y = x @ kernel + bias``.
 

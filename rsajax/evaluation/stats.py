@@ -18,6 +18,7 @@ from statistics import NormalDist
 from typing import Any
 
 import numpy as np
+from scipy.stats import binomtest
 
 __all__ = [
     "normal_quantile",
@@ -47,7 +48,6 @@ def _check_counts(successes: int, trials: int) -> None:
 def _proportion_ci(
     successes: int, trials: int, confidence: float, method: str
 ) -> tuple[float, float]:
-    from scipy.stats import binomtest
 
     _check_counts(successes, trials)
     ci = binomtest(int(successes), int(trials)).proportion_ci(confidence, method=method)

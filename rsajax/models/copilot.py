@@ -28,13 +28,18 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from rsajax.networks import (
+from rsajax import config as config_lib
+from rsajax.io import checkpoints as ckpt
+from rsajax.io.model_files import save_model
+from rsajax.io.release import load_copilot
+from rsajax.models.networks import (
     GaussianPolicy,
     ValueNet,
     gaussian_log_prob,
@@ -192,11 +197,9 @@ def apply_residual(pilot_action: jax.Array, residual: jax.Array) -> jax.Array:
 def load_released(path, family: str) -> tuple[CopilotParams, float]:
     """The paper's pretrained copilot (full obs): (CopilotParams, lambda parameter).
 
-    `family` is 'lunar' or 'drone'. Reads the .pt through rsajax.interop.rsa.load_copilot
+    `family` is 'lunar' or 'drone'. Reads the .pt through rsajax.io.release.load_copilot
     (which raises CheckpointError naming the file when it is unusable).
     """
-    from rsajax.interop.rsa import load_copilot
-
     loaded = load_copilot(path)
     policy = loaded["policy"]
     mean_kernel = np.asarray(policy["params"]["fc_mean"]["kernel"])
@@ -281,3 +284,53 @@ def to_gated(params: CopilotParams) -> CopilotParams:
         full_obs=True,
         goal_gate=jnp.float32(0.0),
     )
+
+
+# ------------------------------------------------------------------ the copilot's file
+
+
+def copilot_header(config, state, extra: dict | None = None) -> dict:
+    """The model-file header of the copilot in train `state` trained with `config`."""
+
+    lam = float(np.logaddexp(0.0, float(np.asarray(state.lambda_param))))  # softplus
+    layout = to_model_layout(state.copilot)
+    header = {
+        "kind": "copilot",
+        "world": world_family(config.env.name),
+        "trained_in": config.env.name,
+        # the copilot's input layout: the goal entries are among its inputs or not
+        "full_obs": bool(layout.full_obs),
+        "env_steps": int(np.asarray(state.env_steps)),
+        "update": int(np.asarray(state.update)),
+        "lambda": lam,
+        "config": config_lib.to_dict(config),
+        "git_commit": ckpt.git_commit(),
+        "versions": ckpt.versions(),
+    }
+    header.update(extra or {})
+    return header
+
+
+def write_copilot(
+    path: str | Path, config, state, extra: dict | None = None, replace: bool = False
+) -> Path:
+    """Write the copilot of train `state` to model file `path`.
+
+    Refuses to overwrite unless `replace` (the training driver's own RUN/copilot.npz,
+    replaced atomically so a reader never sees half a file)."""
+
+    # only what the file holds comes to the host: the copilot and three scalars, all
+    # replicated (the env-batched state may be split over several processes' devices)
+    host = state.replace(
+        copilot=jax.device_get(state.copilot),
+        lambda_param=np.asarray(state.lambda_param),
+        env_steps=np.asarray(state.env_steps),
+        update=np.asarray(state.update),
+    )
+    layout = to_model_layout(host.copilot)  # a closed goal gate: the goal rows dropped
+    trees = {
+        "policy": jax.tree.map(np.asarray, layout.policy),
+        "value": jax.tree.map(np.asarray, layout.value),
+    }
+    header = copilot_header(config, host, extra)
+    return save_model(Path(path), header, trees, overwrite=replace)

@@ -3,8 +3,8 @@ world's action and the world steps.
 
     pilot acts -> copilot adds its residual -> clip(a_h + a_r, -1, 1) -> world steps
 
-Training (rsajax.crppo's rollout), evaluation (rsajax.evaluate's rollout engine) and
-play (rsajax.play.Stepper) all fly through `step`, and evaluation and play take their
+Training (rsajax.training.crppo's rollout), evaluation (rsajax.evaluate's rollout engine) and
+play (rsajax.human.play_loop.Stepper) all fly through `step`, and evaluation and play take their
 residuals from `copilot_residual`; they differ only in what they do around it (training
 samples the residual it learns from and auto-resets, evaluation freezes finished
 episodes, play is one env driven by a person). Shapes: a batch of n envs, [n, act]
@@ -19,7 +19,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from rsajax.copilot import apply_residual
+from rsajax.models.copilot import apply_residual
 
 __all__ = ["SharedStep", "copilot_residual", "step"]
 
@@ -42,7 +42,7 @@ def copilot_residual(
 ) -> jax.Array:
     """The copilot's residual [n, act] for `obs` [n, obs] and `pilot_action` [n, act]:
     `copilot_act(params, obs, pilot_action, key, deterministic)` (the contract of
-    rsajax.copilot.copilot_act), or zeros when there is no copilot."""
+    rsajax.models.copilot.copilot_act), or zeros when there is no copilot."""
     if copilot_act is None:
         return jnp.zeros_like(pilot_action)
     return copilot_act(copilot_params, obs, pilot_action, key, deterministic)

@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import os
 import re
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -48,9 +47,11 @@ import numpy as np
 import optax
 from flax import struct
 
-from rsajax import pilots as pilots_lib
-from rsajax.checkpoint_io import DAMAGED_ARCHIVE_ERRORS, save_model
-from rsajax.networks import GaussianPolicy, gaussian_log_prob
+from rsajax.envs import make
+from rsajax.io.atomic import write_atomically
+from rsajax.io.model_files import DAMAGED_ARCHIVE_ERRORS, save_model
+from rsajax.models.networks import GaussianPolicy, gaussian_log_prob
+from rsajax.pilots import surrogates as pilots_lib
 
 __all__ = [
     "DEMO_VERSION",
@@ -116,17 +117,6 @@ def _validate_episode(obs: Any, action: Any, flags: Any, world: Any, where: str)
     return Episode(obs.astype(np.float32), action.astype(np.float32), flags.astype(np.uint8), world)
 
 
-def _fsync_dir(folder: Path) -> None:
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return  # not supported on this platform/file system
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def write_episode(
     folder: str | os.PathLike,
     index: int,
@@ -142,27 +132,18 @@ def write_episode(
     if path.exists():
         raise DemoError(f"{path}: already exists; refusing to overwrite it")
     folder.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp", dir=folder)
+    arrays = {
+        "version": np.int64(DEMO_VERSION),
+        "world": np.array(world),
+        "obs": episode.obs,
+        "action": episode.action,
+        "flags": episode.flags,
+    }
     try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(
-                f,
-                version=np.int64(DEMO_VERSION),
-                world=np.array(world),
-                obs=episode.obs,
-                action=episode.action,
-                flags=episode.flags,
-            )
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.link(tmp, path)  # fails rather than overwrite if the file appeared meanwhile
+        # never overwrites: fails if the file appeared meanwhile
+        return write_atomically(path, lambda f: np.savez(f, **arrays), overwrite=False)
     except FileExistsError:
         raise DemoError(f"{path}: already exists; refusing to overwrite it") from None
-    finally:
-        os.unlink(tmp)
-    _fsync_dir(folder)
-    return path
 
 
 def read_episode(path: str | os.PathLike) -> Episode:
@@ -462,7 +443,6 @@ def record_demonstrations(
     """Fly ``pilot`` in world ``world_name`` and write each episode to ``folder``
     (continuing after the highest episode index already there, so an interrupted recording
     resumes). Episodes run ``n_parallel`` at a time, each until its first ``done``."""
-    from rsajax.envs import make
 
     world, default_params = make(world_name)
     params = default_params if world_params is None else world_params

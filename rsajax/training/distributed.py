@@ -23,7 +23,9 @@ from __future__ import annotations
 import os
 from typing import Any
 
+import jax
 import numpy as np
+from jax.experimental import multihost_utils
 
 __all__ = [
     "PeerLost",
@@ -65,7 +67,6 @@ def initialize(
     With none and not `auto` nothing happens (a single-process run). Must run before
     anything else touches JAX's devices."""
     global _INITIALIZED
-    import jax
 
     env = [os.environ.get(k) for k in ENV_VARS]
     coordinator = coordinator if coordinator is not None else env[0]
@@ -100,13 +101,11 @@ def is_initialized() -> bool:
 
 
 def process_count() -> int:
-    import jax
 
     return jax.process_count()
 
 
 def process_index() -> int:
-    import jax
 
     return jax.process_index()
 
@@ -120,8 +119,6 @@ def gather(tree: Any) -> Any:
     """Every leaf as a host numpy array of its global value. A leaf split over several
     processes is all-gathered (a collective: every process must call this at the same
     point); a replicated or local one is copied. Alone, the same as `jax.device_get`."""
-    import jax
-    from jax.experimental import multihost_utils
 
     def one(x):
         if isinstance(x, jax.Array) and not (x.is_fully_addressable or x.is_fully_replicated):
@@ -135,7 +132,6 @@ def any_process(flag: bool) -> bool:
     """True on every process when `flag` is true on any (a collective when several)."""
     if process_count() == 1:
         return bool(flag)
-    from jax.experimental import multihost_utils
 
     flags = multihost_utils.process_allgather(np.asarray([bool(flag)], np.int32))
     return bool(np.any(flags))

@@ -2,7 +2,7 @@
 
 One update = a rollout of `rollout_steps` steps in `n_envs` worlds (pilot acts, the
 copilot adds its residual, the world steps with auto-reset) followed by `epochs` passes
-of shuffled minibatches of the constrained PPO loss (rsajax.losses) and of the
+of shuffled minibatches of the constrained PPO loss (rsajax.training.losses) and of the
 Lagrange multiplier's loss. Updates are scanned; the whole run is a pure function of
 the key, so it jits and vmaps over seeds.
 
@@ -22,7 +22,7 @@ Schedules are functions of the env steps taken before the update:
 - both learning rates are multiplied by lr_decay_factor every lr_decay_every env steps.
 
 With `n_devices` other than 1 the envs are split over several devices and the gradients
-all-reduced (rsajax.sharding; docs/training.md, "Several devices and hosts").
+all-reduced (rsajax.training.sharding; docs/training.md, "Several devices and hosts").
 
 The update reads top-down as module-level functions over a static `TrainSpec` (the
 world, the pilot, the optimisers, the sizes; `make_spec`), each pure and jittable:
@@ -36,7 +36,7 @@ world, the pilot, the optimisers, the sizes; `make_spec`), each pure and jittabl
     run_updates(spec, ts, n)                    updates scanned
 
 `make_trainer` binds a spec to them (and jits `init_state` and `run_updates`). The
-pilots come from rsajax.pilot_factory, the auto-resets from rsajax.envs.core.
+pilots come from rsajax.pilots.factory, the auto-resets from rsajax.envs.core.
 """
 
 from __future__ import annotations
@@ -50,8 +50,6 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from rsajax import copilot as cp
-from rsajax import losses, pilot_factory, pilots, sharding, shared_control
 from rsajax.config import LogConfig, TrainConfig, derived
 from rsajax.envs import core
 from rsajax.envs import make as make_world
@@ -61,8 +59,14 @@ from rsajax.envs.core import (
     make_reset_pool,
     pooled_autoreset_step,
 )
-from rsajax.networks import gaussian_entropy, gaussian_log_prob, gaussian_sample
-from rsajax.sharding import env_mesh
+from rsajax.envs.lunar import engine_powers
+from rsajax.models import copilot as cp
+from rsajax.models import shared_control
+from rsajax.models.networks import gaussian_entropy, gaussian_log_prob, gaussian_sample
+from rsajax.pilots import factory as pilot_factory
+from rsajax.pilots import surrogates as pilots
+from rsajax.training import losses, sharding
+from rsajax.training.sharding import env_mesh
 
 __all__ = [
     "TrainState",
@@ -207,7 +211,6 @@ def fuel_term(applied_action: jax.Array, pilot_action: jax.Array) -> jax.Array:
     """The lunar copilot's fuel term min(0, 0.3*(m_applied - m_pilot) + 0.03*(s_applied -
     s_pilot)) (spec-lunar.md): added to R_general, which already charges the applied
     action's fuel, it cancels any gain from saving the pilot's fuel. [n, 2] -> [n]."""
-    from rsajax.envs.lunar import engine_powers
 
     m_app, s_app = engine_powers(applied_action)
     m_pil, s_pil = engine_powers(pilot_action)
@@ -253,7 +256,7 @@ class TrainSpec:
 
 
 def make_spec(config: TrainConfig, pilot=None, axis_name: str | None = None) -> TrainSpec:
-    """The `TrainSpec` of a config (its pilot built by rsajax.pilot_factory unless given)."""
+    """The `TrainSpec` of a config (its pilot built by rsajax.pilots.factory unless given)."""
     d = derived(config)
     world, world_params = make_config_world(config.env)
     if pilot is None:
@@ -282,7 +285,7 @@ _ENV_BATCHED_FIELDS = ("env_state", "pilot_state", "pilot_action", "episode_retu
 
 
 def _place_train_state(mesh, ts: TrainState) -> TrainState:
-    """Env-batched fields split over the devices, the rest replicated (rsajax.sharding)."""
+    """Env-batched fields split over the devices, the rest replicated (rsajax.training.sharding)."""
     return sharding.place(mesh, ts, _ENV_BATCHED_FIELDS)
 
 
@@ -376,7 +379,7 @@ def _autoreset(spec: TrainSpec, pool, pool_used, state, action):
 
 def _rollout_step(spec: TrainSpec, flight: _Flight, carry, key):
     """One step of every env: the pilot's action (computed the step before) plus the
-    copilot's residual, clipped, stepped with auto-reset (rsajax.shared_control.step);
+    copilot's residual, clipped, stepped with auto-reset (rsajax.models.shared_control.step);
     the pilot then acts on the new observation. carry = ((env_state, pilot_state,
     pilot_action [n, act], episode_return [n], episode_cost_return [n]), pool entries
     used []); returns (carry, Transition)."""

@@ -10,19 +10,20 @@ what the model is::
      "obs_normalisation": {"mean": [...], "std": [...], "note": "..."}, ...}
 
 Files are written atomically (temp file, fsync, rename) and never overwritten. Training-run
-checkpoints live elsewhere (:mod:`rsajax.checkpoint`); this is for finished models.
+checkpoints live elsewhere (:mod:`rsajax.io.checkpoints`); this is for finished models.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from rsajax.io.atomic import write_atomically
 
 __all__ = ["FORMAT", "VERSION", "ModelFileError", "save_model", "load_model"]
 
@@ -63,8 +64,11 @@ def _unflatten(flat: dict[str, np.ndarray]) -> dict:
     return trees
 
 
-def save_model(path: str | os.PathLike, header: dict, trees: dict[str, Any]) -> Path:
-    """Write ``trees`` (name -> nested dict of arrays) and ``header`` to a new ``.npz`` file.
+def save_model(
+    path: str | os.PathLike, header: dict, trees: dict[str, Any], overwrite: bool = False
+) -> Path:
+    """Write ``trees`` (name -> nested dict of arrays) and ``header`` to a new ``.npz`` file
+    (atomically: rsajax.io.atomic; with ``overwrite`` it replaces an existing one).
 
     ``header`` must hold ``kind``; ``format`` and ``version`` are added. Refuses to overwrite
     an existing file. Returns the path written.
@@ -72,7 +76,7 @@ def save_model(path: str | os.PathLike, header: dict, trees: dict[str, Any]) -> 
     path = Path(path)
     if path.suffix != ".npz":
         raise ModelFileError(f"{path}: model files end in .npz")
-    if path.exists():
+    if path.exists() and not overwrite:
         raise ModelFileError(f"{path}: already exists; refusing to overwrite it")
     if "kind" not in header:
         raise ModelFileError(f"{path}: header needs a 'kind'")
@@ -85,20 +89,11 @@ def save_model(path: str | os.PathLike, header: dict, trees: dict[str, Any]) -> 
     header_bytes = json.dumps(full_header, sort_keys=True).encode("utf-8")
     flat[_HEADER] = np.frombuffer(header_bytes, dtype=np.uint8)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **flat)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes it 0600; a model file is meant to be shared
-        # os.link fails if the target appeared meanwhile, so a race cannot overwrite.
-        os.link(tmp, path)
+        # without `overwrite` the write fails if the target appeared meanwhile
+        return write_atomically(path, lambda f: np.savez(f, **flat), overwrite=overwrite)
     except FileExistsError:
         raise ModelFileError(f"{path}: already exists; refusing to overwrite it") from None
-    finally:
-        os.unlink(tmp)
-    return path
 
 
 # What reading a damaged .npz can raise: zipfile reports a cut or garbled archive as

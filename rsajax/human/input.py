@@ -35,6 +35,9 @@ from typing import Any, Protocol
 import numpy as np
 import yaml
 
+from rsajax.config import REPO_ROOT
+from rsajax.io.atomic import write_atomically
+
 __all__ = [
     "ACTION_NAMES",
     "KEY_BINDINGS",
@@ -57,7 +60,7 @@ __all__ = [
     "resolve_config_path",
 ]
 
-DEFAULT_CONFIG_PATH = Path(__file__).resolve().parents[1] / "configs" / "gamepad_default.yaml"
+DEFAULT_CONFIG_PATH = REPO_ROOT / "configs" / "gamepad_default.yaml"
 # Where `--calibrate` writes when no --gamepad-config is given, and where play looks next.
 USER_CONFIG_PATH = Path("~/.config/rsajax/gamepad.yaml").expanduser()
 
@@ -360,12 +363,11 @@ def save_mapping(mapping: GamepadMapping, path: str | Path) -> None:
             doc = loaded
     doc[mapping.family] = mapping_to_dict(mapping)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(
+    write_atomically(
+        path,
         "# rsajax gamepad mapping (written by `python -m rsajax.play --calibrate`)\n"
-        + yaml.safe_dump(doc, sort_keys=False)
+        + yaml.safe_dump(doc, sort_keys=False),
     )
-    tmp.replace(path)
 
 
 # ----------------------------------------------------------------------------- calibration

@@ -19,6 +19,8 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from rsajax.config import ConfigError, check_device_split
+
 __all__ = ["ENV_AXIS", "env_mesh", "over_envs", "replicated", "place"]
 
 ENV_AXIS = "envs"
@@ -28,7 +30,6 @@ def env_mesh(config) -> Mesh | None:
     """The mesh of `config.n_devices` devices (0: all of `jax.devices()`) with the one
     axis "envs", or None for a single device. Raises ConfigError when more devices are
     asked for than exist or the envs / minibatches do not split evenly."""
-    from rsajax.config import ConfigError, check_device_split
 
     available = jax.devices()
     n = config.n_devices or len(available)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import importlib.metadata as md
 import json
 import os
 import platform
@@ -33,6 +34,7 @@ from typing import Any
 
 import jax
 import numpy as np
+import orbax.checkpoint as ocp
 
 from rsajax import config as config_lib
 
@@ -63,7 +65,6 @@ class CheckpointError(RuntimeError):
 
 def versions() -> dict[str, str]:
     """Versions of the packages a checkpoint's numbers depend on."""
-    import importlib.metadata as md
 
     out = {"python": platform.python_version()}
     for name in ("rsajax", "jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "numpy", "brax"):
@@ -81,7 +82,7 @@ def git_commit() -> str | None:
     Read once per process: the drivers (rsajax.train, rsajax.sweep) call it when they
     start, so every checkpoint and export of a run records the code the process loaded,
     even if the checkout moves on while a long run trains."""
-    root = Path(__file__).resolve().parents[1]
+    root = config_lib.REPO_ROOT
     try:
         head = subprocess.run(
             ["git", "-C", str(root), "rev-parse", "HEAD"],
@@ -124,10 +125,9 @@ def _as_tree(leaves: list[np.ndarray]) -> dict:
 
 def _checkpointer():
     """orbax's checkpointer, acting for this process alone: checkpoints hold host arrays
-    (gathered first where a run spans several processes; rsajax.distributed), written by
+    (gathered first where a run spans several processes; rsajax.training.distributed), written by
     process 0 and read by each process by itself, so no orbax barrier may wait for the
     others."""
-    import orbax.checkpoint as ocp
 
     me = jax.process_index()
     alone = ocp.options.MultiprocessingOptions(primary_host=me, active_processes={me})
@@ -246,6 +246,12 @@ def _config_differences(saved: dict, current: dict, prefix: str = "") -> list[st
     return diffs
 
 
+def config_differences(saved: dict, current: dict) -> list[str]:
+    """What differs between a checkpoint's saved config (fields it predates at their
+    defaults) and the current one, outside the keys a resumed run may change."""
+    return _config_differences(_with_defaults(saved), current)
+
+
 def read_meta(path: str | Path) -> dict:
     """The meta.json of a checkpoint folder (CheckpointError when unreadable)."""
     path = Path(path)
@@ -273,7 +279,7 @@ def restore(path: str | Path, template: Any, config: config_lib.TrainConfig) -> 
     Returns (state, meta)."""
     path = Path(path).resolve()
     meta = read_meta(path)
-    diffs = _config_differences(_with_defaults(meta.get("config", {})), config_lib.to_dict(config))
+    diffs = config_differences(meta.get("config", {}), config_lib.to_dict(config))
     if diffs:
         raise CheckpointError(
             f"checkpoint {path} was trained with another config (only {_RESUMABLE_TEXT} "

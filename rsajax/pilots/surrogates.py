@@ -34,7 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from rsajax.networks import GaussianPolicy, TanhPolicy, gaussian_sample
+from rsajax.io.release import CheckpointError, load_bc_pilot, load_drone_expert, load_lunar_expert
+from rsajax.models.networks import GaussianPolicy, TanhPolicy, gaussian_sample
 
 __all__ = [
     "Pilot",
@@ -438,21 +439,19 @@ def select_member(pilot: Pilot, index: Any) -> Any:
 
 def release_lunar_expert(path: str | os.PathLike) -> Pilot:
     """The paper's TD3 lunar expert from ``lunar_lander_agent/ckpts/*.pt`` (or converted)."""
-    from rsajax.interop.rsa import load_lunar_expert
 
     return expert("lunar", load_lunar_expert(path))
 
 
 def release_drone_expert(path: str | os.PathLike) -> Pilot:
     """The paper's PPO drone expert from ``drone_reacher_agent/ckpts/*.pt`` (or converted)."""
-    from rsajax.interop.rsa import load_drone_expert
 
     return expert("drone", load_drone_expert(path))
 
 
 def bc_model_files(folder: str | os.PathLike) -> dict[str, Path]:
     """BC model files of a folder, by person: the release layout (``bc*/ckpts/<step>.pt``,
-    the latest step of each) or flat ``*.npz`` model files (converted, or from rsajax.bc)."""
+    the latest step of each) or flat ``*.npz`` model files (converted, or from rsajax.pilots.bc)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: no such folder of BC models")
@@ -479,7 +478,6 @@ def release_bc_stack(
     """Load the BC models of ``folder`` (see :func:`bc_model_files`; all of them, or the
     people in ``names``) and stack them for :func:`imitation`: a ``{"params": ...}``
     tree with a leading model axis. An unknown name is a ValueError naming it."""
-    from rsajax.interop.rsa import CheckpointError, load_bc_pilot
 
     files = bc_model_files(folder)
     if names:

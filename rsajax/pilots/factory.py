@@ -1,9 +1,9 @@
 """One pilot factory: every pilot that training, sweeps, evaluation and play can fly.
 
 A `PilotSpec` names a pilot (frozen, so it can key caches): its kind, the world it flies,
-and where its models come from. `build_pilot(spec)` makes the `rsajax.pilots.Pilot`.
+and where its models come from. `build_pilot(spec)` makes the `rsajax.pilots.surrogates.Pilot`.
 Training reads the spec from its config (`spec_from_config`, the `pilot` section);
-`rsajax.evaluate.load_pilot` builds one from its flags. The sources:
+`rsajax.evaluation.sources.load_pilot` builds one from its flags. The sources:
 
     release    the paper's release under `release_dir`: the TD3 lunar / PPO drone expert
                (newest checkpoint of <agent>/ckpts/) and the BC models of
@@ -27,7 +27,12 @@ from pathlib import Path
 
 import jax.numpy as jnp
 
-from rsajax import pilots
+from rsajax.config import REPO_ROOT, ConfigError
+from rsajax.envs import make
+from rsajax.envs.affine import ACTION_SIZE, expert_action
+from rsajax.io.release import CheckpointError, load_bc_pilot
+from rsajax.pilots import expert_files as experts
+from rsajax.pilots import surrogates as pilots
 
 __all__ = [
     "PilotSpec",
@@ -49,7 +54,6 @@ __all__ = [
     "project_expert",
 ]
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
 KINDS = ("expert", "laggy", "noisy", "imitation", "zero")
 SOURCES = ("release", "project", "scripted", "file")
 PROJECT_EXPERTS = {"lunar": "lunar_lander.npz", "drone": "drone_reacher.npz"}
@@ -83,7 +87,7 @@ class PilotSpec:
     p_repeat: float = 0.8
     p_noise: float = 0.5
     p_switch: float = 0.001
-    shared_draws: bool = False  # one coin per step for the batch (rsajax.pilots)
+    shared_draws: bool = False  # one coin per step for the batch (rsajax.pilots.surrogates)
 
 
 def spec_from_config(config) -> PilotSpec:
@@ -213,7 +217,6 @@ def zero_pilot(action_size: int) -> pilots.Pilot:
 
 def affine_expert(world_params) -> pilots.Pilot:
     """The affine world's scripted controller (envs.affine.expert_action)."""
-    from rsajax.envs.affine import ACTION_SIZE, expert_action
 
     def act(params, state, obs, key):
         return expert_action(obs, params).astype(jnp.float32), state
@@ -254,7 +257,6 @@ def scripted_lunar_expert() -> pilots.Pilot:
 def project_expert(family: str) -> pilots.Pilot:
     """This project's own expert of a world family (`source: project`): the Brax PPO
     expert shipped as models/experts/<world>.npz (docs/pilots.md), deterministic."""
-    from rsajax import experts
 
     name = PROJECT_EXPERTS.get(family)
     path = REPO_ROOT / "models" / "experts" / str(name)
@@ -269,8 +271,6 @@ def project_expert(family: str) -> pilots.Pilot:
 def _expert_from_file(path: Path, family: str, field: str) -> pilots.Pilot:
     """The expert in a model file: a project expert (rsajax.experts) or the paper's TD3
     lunar / PPO drone expert (a release .pt or its converted .npz)."""
-    from rsajax import experts
-    from rsajax.interop.rsa import CheckpointError
 
     try:
         if experts.is_expert_file(path):  # this project's own (python -m rsajax.experts)
@@ -283,7 +283,6 @@ def _expert_from_file(path: Path, family: str, field: str) -> pilots.Pilot:
 
 
 def _imitation(spec: PilotSpec) -> pilots.Pilot:
-    from rsajax.interop.rsa import CheckpointError, load_bc_pilot
 
     family = world_family(spec.world)
     files = bc_files(spec)
@@ -306,8 +305,6 @@ def _base_expert(spec: PilotSpec, world_params) -> pilots.Pilot:
     family = world_family(spec.world)
     if family == "affine":
         if world_params is None:
-            from rsajax.envs import make
-
             world_params = make(spec.world)[1]
         return affine_expert(world_params)
     if spec.source == "project":
@@ -337,8 +334,6 @@ def build_pilot(spec: PilotSpec, world_params=None) -> pilots.Pilot:
         )
     family = world_family(spec.world)
     if spec.kind == "zero":
-        from rsajax.envs import make
-
         return zero_pilot(int(make(spec.world)[0].action_size))
     if spec.kind == "imitation":
         if family == "affine":
@@ -364,7 +359,6 @@ _CONFIG_KEYS = {"bc_include": "pilot.bc_models", "bc_exclude": "pilot.bc_models"
 def pilot_from_config(config, world_params=None) -> pilots.Pilot:
     """The pilot of a `TrainConfig` (`spec_from_config`), its errors ConfigErrors naming
     the config key ("pilot.release_dir: ..."). `world_params`: as `build_pilot`."""
-    from rsajax.config import ConfigError
 
     try:
         return build_pilot(spec_from_config(config), world_params)

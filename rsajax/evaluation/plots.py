@@ -215,7 +215,8 @@ def outcome_bars(
     """Success and crash bars: rows[copilot][pilot] = a `stats.summarize` dict.
 
     One group per pilot, one bar per copilot, 95% Wilson intervals as error bars; the
-    paper's value (paper[metric][copilot][pilot], e.g. `rsajax.paper.PAPER_TABLES[world]`)
+    paper's value (paper[metric][copilot][pilot], e.g.
+    `rsajax.evaluation.paper.PAPER_TABLES[world]`)
     as a black tick where given.
     """
     plt = _pyplot()
