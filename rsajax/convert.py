@@ -8,6 +8,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from rsajax.console import to_console
 from rsajax.io import release as rsa
 from rsajax.io.convert import ConvertError, convert_release
 
@@ -15,6 +16,7 @@ __all__ = ["main"]
 
 
 def main(argv: list[str] | None = None) -> int:
+    to_console()
     parser = argparse.ArgumentParser(
         prog="python -m rsajax.convert",
         description="Convert the paper's release models (.pt) into rsajax .npz model files.",

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import jax
 
+from rsajax.console import to_console
 from rsajax.envs import make
 from rsajax.envs import names as world_names
 from rsajax.evaluation import paper, plots, stats
@@ -390,6 +391,7 @@ def _enable_compile_cache(folder: str | None) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    to_console()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

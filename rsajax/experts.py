@@ -17,6 +17,7 @@ from typing import Any
 import jax
 import yaml
 
+from rsajax.console import to_console
 from rsajax.envs import make
 from rsajax.evaluation import rollout as ev
 from rsajax.evaluation import stats
@@ -102,6 +103,7 @@ def _print_summary(summary: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    to_console()
     args = build_parser().parse_args(argv)
     try:
         if args.command == "train":

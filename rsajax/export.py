@@ -8,6 +8,7 @@ import argparse
 import sys
 
 from rsajax.config import ConfigError
+from rsajax.console import to_console
 from rsajax.io.model_files import ModelFileError
 from rsajax.training.export import ExportError, export_run
 from rsajax.training.run_folder import COPILOT_FILE
@@ -15,6 +16,7 @@ from rsajax.training.sweep import export_sweep, is_sweep_folder
 
 
 def main(argv=None) -> int:
+    to_console()
     ap = argparse.ArgumentParser(
         prog="python -m rsajax.export",
         description="Export a trained copilot as a model file.",

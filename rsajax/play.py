@@ -16,6 +16,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from rsajax.console import to_console
 from rsajax.human import input as rinput
 from rsajax.human.play_loop import (
     PLAYABLE_WORLDS,
@@ -53,6 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    to_console()
     args = build_parser().parse_args(argv)
     enable_compile_cache()
     if args.episodes < 1:

@@ -47,6 +47,7 @@ import sys
 import yaml
 
 from rsajax import config as config_lib
+from rsajax.console import to_console
 from rsajax.train import exit_code_of
 from rsajax.training.sweep import _sweep_record, run_sweep
 
@@ -85,6 +86,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    to_console()
     args = _parser().parse_args(argv)
 
     def call() -> int:

@@ -39,6 +39,7 @@ import sys
 import yaml
 
 from rsajax import config as config_lib
+from rsajax.console import to_console
 from rsajax.io.checkpoints import CheckpointError
 from rsajax.training import distributed
 from rsajax.training.driver import device_line, run
@@ -114,6 +115,7 @@ def _start_processes(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    to_console()
     args = _parser().parse_args(argv)
     try:
         processes = _start_processes(args)

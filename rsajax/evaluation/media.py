@@ -4,6 +4,7 @@ the other lunar world) and Figure 5 (outcome bars) of one pilot, and a GIF of ep
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +22,8 @@ from rsajax.evaluation.rollout import (
     evaluate,
 )
 from rsajax.evaluation.sources import world_family
+
+log = logging.getLogger(__name__)
 
 
 def _single_record(family: str, positions: bool, video_envs: int):
@@ -103,7 +106,7 @@ def _single_plots(args, pilot, copilot, summary, result, baseline) -> None:
                     record=record,
                 )
                 s = stats.summarize(res)
-                print(f"{other} ({args.plot_episodes} episodes, {name}): {format_summary(s)}")
+                log.info(f"{other} ({args.plot_episodes} episodes, {name}): {format_summary(s)}")
                 panels.append(
                     (f"{other}, {pilot.name}, {name}", _tracks(other, res, args.plot_episodes))
                 )
@@ -113,7 +116,7 @@ def _single_plots(args, pilot, copilot, summary, result, baseline) -> None:
             columns=2 if copilot is not None else 1,
             suptitle=f"{pilot.name} pilot: paths coloured by outcome",
         )
-        print(f"wrote {path}")
+        log.info(f"wrote {path}")
     rows = {label: {args.pilot: summary}}
     if baseline is not None:
         rows = {"none": {args.pilot: stats.summarize(baseline)}, label: {args.pilot: summary}}
@@ -123,7 +126,7 @@ def _single_plots(args, pilot, copilot, summary, result, baseline) -> None:
         paper=paper.PAPER_TABLES.get(paper_world(args.env)),
         title=f"{args.env}, {args.episodes} episodes per bar",
     )
-    print(f"wrote {path}")
+    log.info(f"wrote {path}")
 
 
 def _copilot_label(copilot: Copilot | None) -> str:
@@ -163,7 +166,7 @@ def write_video(world_name: str, params: Any, result: EvalResult, args) -> Path 
     """A GIF of the first `--video-episodes` episodes of `result` (pillow writes it)."""
 
     if not render.renderable(world_name):
-        print(f"no renderer for {world_name} yet: --video skipped")
+        log.info(f"no renderer for {world_name} yet: --video skipped")
         return None
     try:
         from PIL import Image
@@ -184,5 +187,5 @@ def write_video(world_name: str, params: Any, result: EvalResult, args) -> Path 
         "success" if s else "crash" if c else "timeout" if t else "neither"
         for s, c, t in zip(result.success[:k], result.crash[:k], result.timeout[:k], strict=True)
     ]
-    print(f"wrote {path} ({len(images)} frames; episodes: {', '.join(outcomes)})")
+    log.info(f"wrote {path} ({len(images)} frames; episodes: {', '.join(outcomes)})")
     return path

@@ -8,6 +8,7 @@ Esc quits (the episode in flight is not recorded).
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -21,6 +22,8 @@ from rsajax.human import input as rinput
 from rsajax.human.play_loop import FPS, MAX_SKIPPED_DRAWS, Phase, PlayLoop, View
 
 __all__ = ["FrameTimer", "KeyboardSource", "GamepadSource", "Window"]
+
+log = logging.getLogger(__name__)
 
 
 # ----------------------------------------------------------------------------- input sources
@@ -381,8 +384,8 @@ def make_source(kind: str, family: str, config: str | None):
             joy.init()
             path = rinput.resolve_config_path(config)
             mapping = rinput.load_mapping(family, path)
-            print(f"gamepad mapping: {path}")
-            print(f"gamepad: {joy.get_name()} ({joy.get_numaxes()} axes)")
+            log.info(f"gamepad mapping: {path}")
+            log.info(f"gamepad: {joy.get_name()} ({joy.get_numaxes()} axes)")
             return GamepadSource(mapping, joy)
         if kind == "gamepad":
             raise RuntimeError("--input gamepad: no joystick found")

@@ -14,9 +14,9 @@ exit codes: rsajax.train and rsajax.sweep.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import signal
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -40,6 +40,8 @@ __all__ = [
     "InterruptFlag",
     "device_line",
 ]
+
+log = logging.getLogger(__name__)
 
 LOSS_METRICS = ("loss", "surrogate_loss", "value_loss", "entropy", "penalty", "lambda_loss")
 
@@ -110,18 +112,15 @@ class InterruptFlag:
     """Between `install()` and `restore()`, the first SIGINT sets `.raised` (the driver
     finishes its chunk, checkpoints and exits 130); a second one interrupts at once."""
 
-    def __init__(self, out):
+    def __init__(self):
         self.raised = False
-        self._out = out
         self._previous = None
 
     def _handle(self, signum, frame):
         if self.raised:
             raise KeyboardInterrupt
         self.raised = True
-        print(
-            "\nSIGINT: finishing this chunk, then saving a checkpoint", file=self._out, flush=True
-        )
+        log.info("SIGINT: finishing this chunk, then saving a checkpoint")
 
     def install(self) -> InterruptFlag:
         try:
@@ -136,14 +135,14 @@ class InterruptFlag:
 
 
 def checkpoint_after_chunk(save, state, interrupted: InterruptFlag, finished: bool,
-                           chunks: int, every: int, out) -> bool:  # fmt: skip
+                           chunks: int, every: int) -> bool:  # fmt: skip
     """After a chunk: `save(state)` if a checkpoint is due (a SIGINT, the last update, or
     every `every` chunks). True when a SIGINT asks the driver to stop (it exits 130)."""
     if interrupted.raised or finished or chunks % every == 0:
         path = save(state)
         if interrupted.raised:
             where = path if path is not None else "by process 0"
-            print(f"saved {where}; continue with --resume", file=out, flush=True)
+            log.info(f"saved {where}; continue with --resume")
             return True
     return False
 
@@ -184,17 +183,16 @@ class Job:
         return self.members[0].config.log  # log.* is one for all runs of a sweep
 
 
-def drive(job: Job, state: Any, max_chunks: int | None = None, out=None) -> tuple[Any, int]:
+def drive(job: Job, state: Any, max_chunks: int | None = None) -> tuple[Any, int]:
     """Train `state` to `job.n_updates` updates (or `max_chunks` chunks: tests simulate a
     stop with it). Returns (state, exit code: 0, 3 non-finite, 6 peer lost, 130 SIGINT)."""
-    out = sys.stdout if out is None else out
     exit_code, chunks = 0, 0
     steps_timed, seconds_timed = 0, 0.0
     start_wall = time.time()
     if job.writes:
         for member in job.members:
             member.open_writer()
-    interrupted = InterruptFlag(out).install()
+    interrupted = InterruptFlag().install()
     try:
         while job.update_of(state) < job.n_updates:
             if max_chunks is not None and chunks >= max_chunks:
@@ -223,19 +221,19 @@ def drive(job: Job, state: Any, max_chunks: int | None = None, out=None) -> tupl
                     member.record_chunk(job.member_state(state, i) if best else None, m, r)
                 if job.log.progress:
                     rate = steps_timed / seconds_timed if seconds_timed > 0 else None
-                    print(job.progress(rows, per_member, rate), file=out, flush=True)
+                    log.info(job.progress(rows, per_member, rate))
             # a SIGINT to any process of a run stops them all after this chunk
             interrupted.raised = distributed.any_process(interrupted.raised)
             finished = job.update_of(state) >= job.n_updates
             every = job.log.checkpoint_every_chunks
-            if checkpoint_after_chunk(job.save, state, interrupted, finished, chunks, every, out):
+            if checkpoint_after_chunk(job.save, state, interrupted, finished, chunks, every):
                 exit_code = 130
                 break
     except TrainingStopped as err:
-        print(f"error: {err}", file=sys.stderr, flush=True)
+        log.error(f"error: {err}")
         exit_code = 3
     except distributed.PeerLost as err:
-        print(f"error: {err}", file=sys.stderr, flush=True)
+        log.error(f"error: {err}")
         exit_code = 6
     finally:
         for member in job.members:
@@ -246,7 +244,7 @@ def drive(job: Job, state: Any, max_chunks: int | None = None, out=None) -> tupl
         for i, member in enumerate(job.members):
             member.write_final_copilot(job.member_state(state, i))
     if exit_code == 0 and seconds_timed > 0:
-        print(job.done(state, steps_timed / seconds_timed), file=out)
+        log.info(job.done(state, steps_timed / seconds_timed))
     return state, exit_code
 
 
@@ -269,7 +267,6 @@ def run(
     run_dir: str | Path,
     resume: bool = False,
     max_chunks: int | None = None,
-    out=None,
 ):
     """Train (or resume) into `run_dir`. Returns (final train state, exit code).
 
@@ -277,7 +274,6 @@ def run(
     With several processes (rsajax.training.distributed) every process calls this with the
     same arguments; process 0 alone writes the run folder.
     """
-    out = sys.stdout if out is None else out
     main = distributed.is_main()
     several = distributed.process_count() > 1
     run_dir = Path(run_dir)
@@ -290,12 +286,10 @@ def run(
     d = config_lib.derived(config)
     trainer = crppo.make_trainer(config)  # builds pilot (reads model files) before compiling
     key = jax.random.PRNGKey(config.seed)
-    print(
+    log.info(
         f"compiling the training program ({d.n_updates:,d} updates of {d.batch_size:,d} env "
         f"steps; {config.log.updates_per_chunk} per chunk): the first progress line follows "
-        "the first chunk (on a CPU the lunar worlds' compile takes a few minutes)",
-        file=out,
-        flush=True,
+        "the first chunk (on a CPU the lunar worlds' compile takes a few minutes)"
     )
     resume_update = None
     if resume:
@@ -303,9 +297,7 @@ def run(
         state, meta = ckpt.restore(path, jax.eval_shape(trainer.init, key), config)
         _check_processes(meta, path)
         resume_update = meta["update"]
-        print(
-            f"resumed from {path} (update {meta['update']}, {meta['env_steps']:,d} steps)", file=out
-        )
+        log.info(f"resumed from {path} (update {meta['update']}, {meta['env_steps']:,d} steps)")
     else:
         state = trainer.init(key)
     member = Member("run", config, run_dir)
@@ -362,7 +354,7 @@ def run(
         ),
         writes=main,
     )
-    return drive(job, state, max_chunks, out)
+    return drive(job, state, max_chunks)
 
 
 def device_line() -> tuple[str, bool]:

@@ -4,7 +4,7 @@ driver. Command, files and exit codes: rsajax.sweep.
 
 from __future__ import annotations
 
-import sys
+import logging
 from pathlib import Path
 
 import jax
@@ -37,6 +37,8 @@ __all__ = [
     "part_runs",
     "checkpoint_dir",
 ]
+
+log = logging.getLogger(__name__)
 
 RUNS_AXIS = "runs"  # the vmap axis of the sweep's runs (envs.core.any_across reads it)
 
@@ -133,12 +135,10 @@ def run_sweep(
     run_dir: str | Path,
     resume: bool = False,
     max_chunks: int | None = None,
-    out=None,
     part: tuple[int, int] = (0, 1),
 ):
     """Train (or resume) every run of a sweep into `run_dir`, or with `part` = (I, N) the
     runs of process I of N (`part_runs`). Returns (stacked state, code)."""
-    out = sys.stdout if out is None else out
     run_dir = Path(run_dir)
     all_runs = runs
     runs = part_runs(runs, part)
@@ -154,12 +154,10 @@ def run_sweep(
         record["part"] = list(part)
     d = config_lib.derived(first)
     where, _ = device_line()
-    print(
+    log.info(
         f"found {where}; compiling {len(runs)} runs x {trainer.n_updates:,d} updates of "
         f"{d.batch_size:,d} env steps in one program: the first progress line follows the "
-        "first chunk",
-        file=out,
-        flush=True,
+        "first chunk"
     )
     resume_update = None
     if resume:
@@ -173,9 +171,8 @@ def run_sweep(
             )
         state, meta = ckpt.restore(path, jax.eval_shape(trainer.init, trainer.keys()), first)
         resume_update = meta["update"]
-        print(
-            f"resumed from {path} (update {meta['update']}, {meta['env_steps']:,d} steps per run)",
-            file=out,
+        log.info(
+            f"resumed from {path} (update {meta['update']}, {meta['env_steps']:,d} steps per run)"
         )
     else:
         state = trainer.init(trainer.keys())
@@ -224,7 +221,7 @@ def run_sweep(
             f"{rate:,.0f} steps/s over all runs after compilation"
         ),
     )
-    return drive(job, state, max_chunks, out)
+    return drive(job, state, max_chunks)
 
 
 def is_sweep_folder(path: str | Path) -> bool:
