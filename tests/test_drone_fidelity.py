@@ -95,31 +95,31 @@ _PAPER = {
 }
 
 
+# The one gated row MJX + quirk misses (docs/drone.md, "Acceptance"): the laggy expert
+# crashes less than the paper says (0.177 measured, seed 0, 1000 episodes; the reference
+# integrator gives 0.19, the paper 0.234). Asserted as measured, within two standard
+# errors (0.012 near 0.18), so a change of the world or the pilot either way fails.
+_MEASURED_CRASH = {("none", "laggy"): 0.177}
+
+
 @pytest.mark.slow
 @_needs_release
 @pytest.mark.parametrize(
     "row",
-    [
-        pytest.param(
-            ("none", "laggy"),
-            marks=pytest.mark.xfail(
-                reason="measured crash 0.177 vs paper 0.234 (MJX + quirk, 1000 episodes); "
-                "the reference integrator gives 0.19; see docs/drone.md",
-                strict=False,
-            ),
-        ),
-        ("none", "noisy"),
-        ("none", "imitation"),
-        ("imitation", "imitation"),
-    ],
+    [("none", "laggy"), ("none", "noisy"), ("none", "imitation"), ("imitation", "imitation")],
 )
 def test_table2_rates_with_the_reference_coriolis_quirk(row):
     """MJX with coriolis_quirk = 1 (the paper's simulator's dynamics): success and crash
-    within 0.05 of Table II on 1000 episodes."""
+    within 0.05 of Table II on 1000 episodes, except the laggy row's crash rate, which
+    holds its documented measurement (`_MEASURED_CRASH`)."""
     got = _rates("mjx_quirk", row)
     success, crash = _PAPER[row]
     assert abs(got["success"] - success) <= 0.05
-    assert abs(got["crash"] - crash) <= 0.05
+    if row in _MEASURED_CRASH:
+        assert abs(got["crash"] - _MEASURED_CRASH[row]) <= 0.025
+        assert crash - got["crash"] > 0.05  # still the documented miss, not within 0.05
+    else:
+        assert abs(got["crash"] - crash) <= 0.05
 
 
 @pytest.mark.slow
