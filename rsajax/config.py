@@ -482,15 +482,7 @@ def load(
         path = Path(path)
         if not path.is_file():
             raise ConfigError(f"config file {path}: not found")
-        try:
-            loaded = yaml.safe_load(path.read_text())
-        except yaml.YAMLError as err:
-            raise ConfigError(f"config file {path}: not valid YAML ({err})") from err
-        if loaded is None:
-            loaded = {}
-        if not isinstance(loaded, dict):
-            raise ConfigError(f"config file {path}: expected a mapping at the top level")
-        data = loaded
+        data = read_yaml_mapping(path, "config file")
     if accelerator:
         # the preset's, or one given on the command line (applied after the preset's)
         given = _from_dict(TrainConfig, apply_overrides(data, list(overrides)))
@@ -505,6 +497,21 @@ def load(
 def accelerator_overrides(config: TrainConfig) -> tuple[str, ...]:
     """The `on_accelerator` entries of a config (what `load(..., accelerator=True)` adds)."""
     return tuple(config.on_accelerator)
+
+
+def read_yaml_mapping(
+    path: str | Path, what: str, error: type[Exception] = ConfigError
+) -> dict[str, Any]:
+    """The top-level mapping of the YAML file `path` (an empty file is {}); raises `error`
+    naming `what` and the file when it is not YAML or not a mapping."""
+    path = Path(path)
+    try:
+        loaded = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as err:
+        raise error(f"{what} {path}: not valid YAML ({err})") from None
+    if not isinstance(loaded, dict):
+        raise error(f"{what} {path}: expected a mapping at the top level")
+    return loaded
 
 
 def save(config: TrainConfig, path: str | Path) -> None:
@@ -755,13 +762,7 @@ def load_sweep(
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"sweep file {path}: not found")
-    try:
-        loaded = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as err:
-        raise ConfigError(f"sweep file {path}: not valid YAML ({err})") from err
-    if not isinstance(loaded, dict):
-        raise ConfigError(f"sweep file {path}: expected a mapping at the top level")
-    sweep = _from_dict(SweepConfig, loaded)
+    sweep = _from_dict(SweepConfig, read_yaml_mapping(path, "sweep file"))
     if not sweep.members and not sweep.variants:
         raise ConfigError(f"sweep file {path}: members: needs at least one preset (or variants)")
     if not sweep.seeds:

@@ -6,34 +6,8 @@
     python -m rsajax.study analyze study/            # -> study/report.md + PNG figures
     python -m rsajax.study synth study_demo/          # a synthetic study with planted effects
 
-Protocol (spec-training.md, "Human evaluation protocol"), per task:
-  practice alone 10 episodes (optionally 10 more), practice with the copilot 10 (optionally
-  10 more), then 20 scored episodes with each of two copilots, the learned one and a
-  placebo (a_r = 0), shown only as "Copilot A" (flown first) and "Copilot B" (second).
-  After each scored block: 5 absolute statements about that copilot; after both: 5
-  comparative ones. Five-point Likert answers (keys 1-5).
-
-Counterbalancing (deterministic from the participant id, so a crashed session resumes
-with the same assignment): n = the integer formed by the id's digits ("P07" -> 7; an id
-without digits uses the first 8 hex digits of its SHA-256). With k tasks, the task order is
-the permutation number (n // 2) mod k! of the tasks in itertools.permutations order; in the
-task at position j, the learned copilot is "A" (flown first) when (n + j) is even, else
-the placebo is. With two tasks, every 4 consecutive participant numbers cover both task
-orders twice and give each task learned-first and placebo-first twice; each participant
-sees both copilot orders.
-
-Blinding: the participant sees the block's label ("Practice alone", "Practice with the
-copilot", "Copilot A", "Copilot B") and nothing else about it; the placebo runs the same
-compiled step with the residual multiplied out (`Stepper.residual_gain = 0`), so even the
-frame timing matches. The hidden identity is written only to the logs.
-
-Files per participant, all append-only JSON Lines, flushed and fsync'd per record:
-  DIR/<id>/assignment.json   the counterbalanced assignment (written once)
-  DIR/<id>/episodes.jsonl    one record per finished episode (with the hidden condition)
-  DIR/<id>/questionnaire.jsonl  one record per answered statement
-  DIR/<id>/events.jsonl      session start/end, extra-practice decisions
-Re-running `run` with the same id resumes: finished blocks and answered statements are
-skipped, a partly flown block continues with its remaining episodes.
+The protocol (blocks, counterbalancing, blinding, the files of a session):
+rsajax.human.study_protocol; the analysis: rsajax.human.study_analysis.
 """
 
 from __future__ import annotations
@@ -44,6 +18,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from rsajax.console import to_console
 from rsajax.human.input import family_of
 from rsajax.human.play_loop import (
     PLAYABLE_WORLDS,
@@ -83,6 +58,7 @@ def _copilot_specs(values: Sequence[str], tasks: Sequence[str]) -> dict[str, str
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    to_console()
     p = argparse.ArgumentParser(prog="python -m rsajax.study", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run", help="run one participant through the protocol")

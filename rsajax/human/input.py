@@ -35,7 +35,7 @@ from typing import Any, Protocol
 import numpy as np
 import yaml
 
-from rsajax.config import REPO_ROOT
+from rsajax.config import REPO_ROOT, read_yaml_mapping
 from rsajax.io.atomic import write_atomically
 
 __all__ = [
@@ -342,12 +342,7 @@ def load_mapping(family: str, path: str | Path | None = None) -> GamepadMapping:
         if path == DEFAULT_CONFIG_PATH:
             return default_mapping(family)
         raise FileNotFoundError(f"gamepad config {path} does not exist")
-    try:
-        doc = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ValueError(f"gamepad config {path} is not valid YAML: {e}") from e
-    if not isinstance(doc, dict):
-        raise ValueError(f"gamepad config {path} must be a mapping with lunar:/drone: sections")
+    doc = read_yaml_mapping(path, "gamepad config (lunar:/drone: sections)", ValueError)
     if family not in doc:
         return default_mapping(family)
     return mapping_from_dict(family, doc[family], str(path))

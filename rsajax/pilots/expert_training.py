@@ -51,12 +51,11 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
-import yaml
 from brax.training.acme import running_statistics, specs
 from brax.training.agents.ppo import networks as ppo_networks
 from brax.training.agents.ppo import train as ppo
 
-from rsajax.config import REPO_ROOT, ConfigError, _from_dict
+from rsajax.config import REPO_ROOT, ConfigError, _from_dict, read_yaml_mapping
 from rsajax.envs import make
 from rsajax.envs.core import State, autoreset_step
 from rsajax.io import model_files as checkpoint_io
@@ -157,13 +156,7 @@ def load_config(
     path = Path(preset) if preset is not None else REPO_ROOT / "configs" / f"expert_{env}.yaml"
     if not path.is_file():  # no silent fall-back to other settings
         raise ExpertError(f"expert preset {path}: not found (give one with --preset)")
-    try:
-        loaded = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as error:
-        raise ExpertError(f"expert preset {path}: not valid YAML ({error})") from None
-    if not isinstance(loaded, dict):
-        raise ExpertError(f"expert preset {path}: expected a mapping at the top level")
-    data: dict = dict(loaded)
+    data = dict(read_yaml_mapping(path, "expert preset", ExpertError))
     if data.get("env", env) != env:
         raise ExpertError(f"expert preset {path} is for env {data['env']!r}, not {env!r}")
     data["env"] = env
