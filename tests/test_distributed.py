@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from rsajax import train
+from rsajax.io import checkpoints as ckpt
 from rsajax.io.model_files import load_model
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -111,19 +112,21 @@ def test_a_dead_process_is_named_and_the_checkpoint_resumes(tmp_path, capsys):
     total = 64 * 3000  # long enough to kill a process in the middle
     sets = _sets(f"total_steps={total}", "log.checkpoint_every_chunks=100")
     procs = _start(run, 2, sets)
-    latest = run / "checkpoints" / "LATEST"
     deadline = time.time() + 600
-    while not latest.is_file() and time.time() < deadline and procs[0].poll() is None:
+    while (
+        ckpt.latest(run / "checkpoints") is None
+        and time.time() < deadline
+        and procs[0].poll() is None
+    ):
         time.sleep(0.2)
-    assert latest.is_file(), "no checkpoint was written"
+    assert ckpt.latest(run / "checkpoints") is not None, "no checkpoint was written"
     procs[1].send_signal(signal.SIGKILL)
     codes, out = _finish(procs, timeout=300)
     assert codes[0] == 6, out[0]
     message = out[0][1]
     assert "another process has most likely died" in message and "--resume" in message
     assert str(run / "checkpoints") in message  # the last good checkpoint, named
-    name = (run / "checkpoints" / "LATEST").read_text().strip()
-    saved = json.loads((run / "checkpoints" / name / "meta.json").read_text())
+    saved = ckpt.read_meta(ckpt.latest(run / "checkpoints"))
     assert saved["extra"]["processes"] == 2 and saved["extra"]["devices"] == 2
 
     # alone, the run is refused: it was split over two processes

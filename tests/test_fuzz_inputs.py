@@ -319,9 +319,9 @@ def test_checkpoint_meta_of_wrong_types_is_refused(tmp_path, small_checkpoint, m
     src, state, config = small_checkpoint
     dst = tmp_path / src.name
     shutil.copytree(src, dst)
-    meta = json.loads((dst / "meta.json").read_text())
+    meta = json.loads((dst / "meta" / "meta.json").read_text())
     meta_edit(meta)
-    (dst / "meta.json").write_text(json.dumps(meta))
+    (dst / "meta" / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(ckpt.CheckpointError, match="meta.json|not an rsajax"):
         ckpt.restore(dst, state, config)
 

@@ -105,41 +105,42 @@ def test_run_folder_on_read_only_fs_exits_5(tmp_path, capsys, monkeypatch):
 
 def test_disk_full_during_a_checkpoint_keeps_the_last_good_one(tmp_path, monkeypatch, capsys):
     """The orbax writer raises ENOSPC on the second checkpoint: exit 5 naming the error,
-    no half-written folder, LATEST still on checkpoint 1, and --resume finishes the run."""
+    no half-written folder, checkpoint 1 still the latest, and --resume finishes the run."""
     run_dir = tmp_path / "full"
-    real = ckpt._checkpointer
+    real = ckpt._manager
     calls = {"n": 0}
 
     class FullDisk:
-        def __init__(self, inner):
-            self.inner = inner
+        def __init__(self, inner, ckpt_dir):
+            self.inner, self.ckpt_dir = inner, Path(ckpt_dir)
 
-        def save(self, path, *args, **kwargs):
+        def save(self, step, *args, **kwargs):
             calls["n"] += 1
-            if calls["n"] == 2:
-                Path(path).mkdir(parents=True)
-                (Path(path) / "partial").write_bytes(b"\0" * 100)  # something half-written
-                raise OSError(errno.ENOSPC, "No space left on device", str(path))
-            return self.inner.save(path, *args, **kwargs)
+            if calls["n"] == 2:  # orbax's temp folder, half-written
+                tmp = self.ckpt_dir / f"update_{step:08d}.orbax-checkpoint-tmp-1"
+                (tmp / "state").mkdir(parents=True)
+                (tmp / "state" / "partial").write_bytes(b"\0" * 100)
+                raise OSError(errno.ENOSPC, "No space left on device", str(tmp))
+            return self.inner.save(step, *args, **kwargs)
 
         def __getattr__(self, name):
             return getattr(self.inner, name)
 
-    def checkpointer():
-        ocp, inner = real()
-        return ocp, FullDisk(inner)
+    def manager(ckpt_dir, keep=None):
+        inner = real(ckpt_dir, keep)
+        return inner if keep is None else FullDisk(inner, ckpt_dir)  # writers only
 
-    monkeypatch.setattr(ckpt, "_checkpointer", checkpointer)
+    monkeypatch.setattr(ckpt, "_manager", manager)
     code = train.main(["--run-dir", str(run_dir), *sets()])
     assert code == 5
     err = capsys.readouterr().err
     assert "No space left on device" in err and "--resume" in err
     ckpt_dir = run_dir / "checkpoints"
     assert ckpt.latest(ckpt_dir).name == "update_00000001"
-    assert sorted(p.name for p in ckpt_dir.iterdir()) == ["LATEST", "update_00000001"]
+    assert sorted(p.name for p in ckpt_dir.iterdir()) == ["update_00000001"]
     assert updates_in_metrics(run_dir) == [1, 2]  # line 2 has no checkpoint yet
 
-    monkeypatch.setattr(ckpt, "_checkpointer", real)  # space again
+    monkeypatch.setattr(ckpt, "_manager", real)  # space again
     assert train.main(["--run-dir", str(run_dir), "--resume", *sets()]) == 0
     assert updates_in_metrics(run_dir) == [1, 2, 3, 4]  # the stale line 2 was replaced once
     assert ckpt.latest(ckpt_dir).name == "update_00000004"
@@ -183,7 +184,7 @@ def test_resume_with_another_config_is_refused_naming_it(
 
 
 def _edit_meta(run_dir: Path, edit) -> None:
-    path = ckpt.latest(run_dir / "checkpoints") / "meta.json"
+    path = ckpt.latest(run_dir / "checkpoints") / "meta" / "meta.json"
     meta = json.loads(path.read_text())
     edit(meta)
     path.write_text(json.dumps(meta))
@@ -221,20 +222,37 @@ def test_checkpoint_of_another_code_version_is_refused(finished_run, tmp_path, c
     assert train.main(argv) == 4
     assert "leaves saved" in capsys.readouterr().err
 
-    _edit_meta(run_dir, lambda m: m.update(version=2))
+    _edit_meta(run_dir, lambda m: m.update(version=3))
     assert train.main(argv) == 4
-    assert "format version 2, this code reads 1" in capsys.readouterr().err
+    assert "format version 3, this code reads 2" in capsys.readouterr().err
 
 
-def test_missing_latest_pointer_falls_back_to_newest_complete(finished_run, tmp_path):
-    """A kill between renaming the first checkpoint into place and writing LATEST."""
+def test_a_killed_save_is_neither_listed_nor_resumed_from(finished_run, tmp_path):
+    """A kill mid-save leaves orbax's temp folder (renamed into place only when complete):
+    the latest checkpoint is still the last complete one, a resume continues from it and
+    its first save clears the temp folder."""
     run_dir = copy_run(finished_run, tmp_path)
     ckpt_dir = run_dir / "checkpoints"
-    (ckpt_dir / "LATEST").unlink()
+    killed = ckpt_dir / "update_00000003.orbax-checkpoint-tmp-7"
+    shutil.copytree(ckpt_dir / "update_00000002", killed)
+    (killed / "meta" / "meta.json").write_text("{")  # cut short
+    assert [p.name for p in ckpt.list_checkpoints(ckpt_dir)] == [
+        "update_00000001",
+        "update_00000002",
+    ]
     assert ckpt.latest(ckpt_dir).name == "update_00000002"
-    (ckpt_dir / "LATEST").write_text("update_00000099\n")  # dangling pointer: refused
-    with pytest.raises(ckpt.CheckpointError, match="update_00000099"):
-        ckpt.latest(ckpt_dir)
+    argv = ["--run-dir", str(run_dir), "--resume", *sets("total_steps=256")]
+    assert train.main(argv) == 0
+    assert ckpt.latest(ckpt_dir).name == "update_00000004" and not killed.exists()
+    assert updates_in_metrics(run_dir) == [1, 2, 3, 4]
+
+
+def test_a_checkpoint_of_the_old_layout_is_refused_naming_its_version(finished_run, tmp_path):
+    run_dir = copy_run(finished_run, tmp_path)
+    path = ckpt.latest(run_dir / "checkpoints")
+    (path / "meta" / "meta.json").rename(path / "meta.json")  # meta.json beside state/
+    with pytest.raises(ckpt.CheckpointError, match="format version 1"):
+        ckpt.read_meta(path)
 
 
 # --------------------------------------------------------------------- NaN from the world

@@ -9,8 +9,9 @@ folder stays usable at the moment of the kill.
 Kill points are made deterministic by a small wrapper (below, run with `python -c`) that
 only slows the real code down: RELIABILITY_PRE_SAVE_SLEEP sleeps before each checkpoint
 (the metrics of the chunk are already on disk, the checkpoint is not), and
-RELIABILITY_MID_SAVE_SLEEP sleeps inside the write, after orbax has written the state
-into the temporary folder. The production code has no test hooks.
+RELIABILITY_MID_SAVE_SLEEP sleeps inside orbax's save, after the state and the meta are
+in its temporary folder and before that is renamed into place. The production code has
+no test hooks.
 
 The processes share a JAX persistent compilation cache (one compile, then ~15 s per
 process on the shared 2-core machine); all tests here are slow.
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -45,28 +47,22 @@ SETTINGS = TINY_AFFINE + [
     "total_steps=512",  # 8 updates of 64 steps
 ]
 N_UPDATES = 8
+TMP = ".orbax-checkpoint-tmp"  # the suffix of orbax's temporary checkpoint folders
 
 WRAPPER = r"""
 import os, sys, time
+import orbax.checkpoint as ocp
 from rsajax.io import checkpoints as ck
 pre = float(os.environ.get("RELIABILITY_PRE_SAVE_SLEEP", "0"))
 mid = float(os.environ.get("RELIABILITY_MID_SAVE_SLEEP", "0"))
-real_save, real_checkpointer = ck.save, ck._checkpointer
+real_save, real_finalize = ck.save, ocp.CompositeCheckpointHandler.finalize
 def save(*args, **kwargs):
     time.sleep(pre)
     return real_save(*args, **kwargs)
-class SlowSave:
-    def __init__(self, inner):
-        self.inner = inner
-    def save(self, *args, **kwargs):
-        self.inner.save(*args, **kwargs)
-        time.sleep(mid)
-    def __getattr__(self, name):
-        return getattr(self.inner, name)
-def checkpointer():
-    ocp, inner = real_checkpointer()
-    return ocp, SlowSave(inner)
-ck.save, ck._checkpointer = save, checkpointer
+def finalize(self, directory):  # every item written, the folder not yet renamed
+    time.sleep(mid)
+    return real_finalize(self, directory)
+ck.save, ocp.CompositeCheckpointHandler.finalize = save, finalize
 from rsajax import train
 sys.exit(train.main(sys.argv[1:]))
 """
@@ -123,8 +119,12 @@ def kill(proc):
 
 
 def latest_name(run_dir: Path) -> str | None:
-    pointer = run_dir / "checkpoints" / "LATEST"
-    return pointer.read_text().strip() if pointer.is_file() else None
+    """The newest checkpoint renamed into place (orbax renames a folder only when it is
+    complete); read from the file system directly, as it is polled every 5 ms."""
+    folder = run_dir / "checkpoints"
+    names = [p.name for p in folder.glob("update_*")] if folder.is_dir() else []
+    names = sorted(n for n in names if re.fullmatch(r"update_\d{8}", n))
+    return names[-1] if names else None
 
 
 def metric_lines(run_dir: Path) -> int:
@@ -155,7 +155,7 @@ def final_leaves(run_dir: Path):
 
 
 def assert_usable(run_dir: Path):
-    """At any kill point: LATEST (if any) names a complete checkpoint whose digest holds."""
+    """At any kill point: the latest checkpoint (if any) is complete and its digest holds."""
     path = ckpt.latest(run_dir / "checkpoints")
     if path is not None:
         final_leaves(run_dir)  # raises CheckpointError on damage
@@ -214,19 +214,19 @@ def test_sigkill_during_checkpoint_write(tmp_path, jax_cache, reference):
     run_dir = tmp_path / "run"
     ckpt_dir = run_dir / "checkpoints"
     proc = start(run_dir, jax_cache, mid_sleep=30.0)
-    # the second checkpoint's state is written, its meta.json not yet, nothing renamed
+    # the second checkpoint is written into orbax's temp folder, not yet renamed
     wait_for(
         proc,
-        lambda: any((p / "state").is_dir() for p in ckpt_dir.glob("update_00000004.tmp-*")),
+        lambda: any((p / "state").is_dir() for p in ckpt_dir.glob(f"update_00000004{TMP}*")),
         "the temp folder of checkpoint 4",
     )
     kill(proc)
     assert latest_name(run_dir) == "update_00000002"
     assert [p.name for p in ckpt.list_checkpoints(ckpt_dir)] == ["update_00000002"]
-    assert list(ckpt_dir.glob("*.tmp-*"))  # the half-written folder is there ...
+    assert list(ckpt_dir.glob(f"*{TMP}*"))  # the half-written folder is there ...
     assert_usable(run_dir)
     resume_to_end(run_dir, jax_cache)
-    assert not list(ckpt_dir.glob("*.tmp-*"))  # ... and cleaned up by the next save
+    assert not list(ckpt_dir.glob(f"*{TMP}*"))  # ... and cleaned up by the next save
     assert_equals_reference(run_dir, reference)
 
 

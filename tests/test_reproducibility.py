@@ -81,9 +81,8 @@ def test_checkpoints_record_versions_and_commit(tmp_path):
             text=True,
         ).stdout.strip()
     )
-    # the resolved config is recorded both in meta.json and as YAML beside it
-    assert C.from_dict(meta["config"]) == C.load(last / "config.yaml")
-    assert C.load(tmp_path / "r" / "config.yaml") == C.load(last / "config.yaml")
+    # the checkpoint records the resolved config, the one the run folder holds as YAML
+    assert C.from_dict(meta["config"]) == C.load(tmp_path / "r" / "config.yaml")
 
 
 def test_commit_is_read_once_so_a_run_records_the_code_it_loaded(monkeypatch):

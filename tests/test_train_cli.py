@@ -63,10 +63,10 @@ def test_resume_equals_uninterrupted_run(tmp_path):
     for x, y in zip(a, b, strict=True):
         assert np.array_equal(np.asarray(x), np.asarray(y))  # bit for bit
     assert _metric_rows(tmp_path / "full") == _metric_rows(tmp_path / "split")
-    # the resolved config lies beside every checkpoint
+    # every checkpoint records the resolved config
     last = ckpt.latest(tmp_path / "split" / "checkpoints")
-    assert C.load(last / "config.yaml") == config
-    meta = json.loads((last / "meta.json").read_text())
+    meta = ckpt.read_meta(last)
+    assert C.from_dict(meta["config"]) == config
     assert meta["update"] == 4 and meta["versions"]["jax"] == jax.__version__
 
 
@@ -98,7 +98,7 @@ def test_resume_reads_a_checkpoint_older_than_a_config_field(tmp_path):
     # a checkpoint written before a field existed resumes when the field has its default
     config = tiny("total_steps=64")
     driver.run(config, tmp_path / "r")
-    meta_path = ckpt.latest(tmp_path / "r" / "checkpoints") / "meta.json"
+    meta_path = ckpt.latest(tmp_path / "r" / "checkpoints") / "meta" / "meta.json"
     meta = json.loads(meta_path.read_text())
     assert meta["config"]["env"].pop("stagger_start") is False
     meta_path.write_text(json.dumps(meta))

@@ -1,21 +1,23 @@
 """Training checkpoints: orbax-saved train state + resolved config + versions + commit.
 
-Layout of a run folder's checkpoints:
+orbax's `CheckpointManager` keeps them: it writes each checkpoint under a temporary
+name and renames it into place when complete (a crash mid-save leaves the previous
+one in force), keeps the newest `keep` and finds the latest complete one. Layout:
 
     checkpoints/
-      update_00000040/          one checkpoint (a folder, renamed into place when complete)
+      update_00000040/          one checkpoint (step 40: the update it was taken after)
         state/                  orbax StandardCheckpointHandler output: the state's leaves
-        meta.json               config, update, env steps, versions, git commit, leaf
+        meta/meta.json          config, update, env steps, versions, git commit, leaf
                                 shapes/dtypes and a SHA-256 of every leaf's bytes
-        config.yaml             the resolved config (human readable copy)
-      LATEST                    name of the last good checkpoint (replaced atomically)
+        _CHECKPOINT_METADATA    orbax's own record of the step
 
-A checkpoint is written under a temporary name and renamed when complete, then LATEST
-is replaced (os.replace), so a crash mid-save leaves the previous one in force.
 `restore` refuses (CheckpointError, nothing deleted or rewritten) a checkpoint whose
 leaves do not match their recorded digest (corrupt), whose structure differs from the
 state the current config builds, or whose config differs from the current one in
 anything but the keys a resumed run may change (total_steps, log.*, n_devices).
+Checkpoints hold host arrays (gathered first where a run spans several processes;
+rsajax.training.distributed), written by process 0 and read by each process by itself,
+so every orbax object here acts for its own process alone: no barrier waits for others.
 """
 
 from __future__ import annotations
@@ -24,7 +26,6 @@ import functools
 import hashlib
 import importlib.metadata as md
 import json
-import os
 import platform
 import shutil
 import subprocess
@@ -49,9 +50,9 @@ __all__ = [
     "git_commit",
 ]
 
-LATEST = "LATEST"
 PREFIX = "update_"
-FORMAT_VERSION = 1
+META_FILE = "meta.json"
+FORMAT_VERSION = 2  # 1: the hand-written layout (meta.json beside state/, a LATEST file)
 # keys a resumed run may change without changing what is being trained (n_devices only
 # changes the order of float32 sums across devices). Keys a checkpoint predates are
 # taken at their defaults (_with_defaults), not listed here.
@@ -123,16 +124,36 @@ def _as_tree(leaves: list[np.ndarray]) -> dict:
     return {f"leaf_{i:05d}": x for i, x in enumerate(leaves)}
 
 
-def _checkpointer():
-    """orbax's checkpointer, acting for this process alone: checkpoints hold host arrays
-    (gathered first where a run spans several processes; rsajax.training.distributed), written by
-    process 0 and read by each process by itself, so no orbax barrier may wait for the
-    others."""
-
+def _alone() -> ocp.options.MultiprocessingOptions:
     me = jax.process_index()
-    alone = ocp.options.MultiprocessingOptions(primary_host=me, active_processes={me})
-    handler = ocp.StandardCheckpointHandler(multiprocessing_options=alone)
-    return ocp, ocp.Checkpointer(handler, multiprocessing_options=alone)
+    return ocp.options.MultiprocessingOptions(primary_host=me, active_processes={me})
+
+
+def _manager(ckpt_dir: Path, keep: int | None = None) -> ocp.CheckpointManager:
+    """orbax's manager of a checkpoints folder, for this process alone. With `keep` it
+    writes (creating the folder, keeping the newest `keep`, clearing the temp folders
+    of killed saves); without, it only reads."""
+    alone = _alone()
+    options = ocp.CheckpointManagerOptions(
+        max_to_keep=keep,
+        step_prefix=PREFIX.rstrip("_"),
+        step_format_fixed_length=8,
+        create=keep is not None,
+        read_only=keep is None,
+        cleanup_tmp_directories=keep is not None,
+        enable_async_checkpointing=False,
+        save_root_metadata=False,
+        multiprocessing_options=alone,
+    )
+    handlers = {
+        "state": ocp.StandardCheckpointHandler(multiprocessing_options=alone),
+        "meta": ocp.JsonCheckpointHandler(filename=META_FILE, multiprocessing_options=alone),
+    }
+    return ocp.CheckpointManager(ckpt_dir.resolve(), options=options, item_handlers=handlers)
+
+
+def _step_dir(ckpt_dir: Path, step: int) -> Path:
+    return Path(ckpt_dir) / f"{PREFIX}{int(step):08d}"
 
 
 def list_checkpoints(ckpt_dir: str | Path) -> list[Path]:
@@ -140,25 +161,17 @@ def list_checkpoints(ckpt_dir: str | Path) -> list[Path]:
     ckpt_dir = Path(ckpt_dir)
     if not ckpt_dir.is_dir():
         return []
-    found = [p for p in ckpt_dir.iterdir() if p.is_dir() and p.name.startswith(PREFIX)]
-    found = [p for p in found if "." not in p.name and (p / "meta.json").is_file()]
-    return sorted(found, key=lambda p: p.name)
+    manager = _manager(ckpt_dir)
+    try:
+        return [_step_dir(ckpt_dir, step) for step in sorted(manager.all_steps())]
+    finally:
+        manager.close()
 
 
 def latest(ckpt_dir: str | Path) -> Path | None:
-    """The checkpoint LATEST points at, or None when there is none."""
-    ckpt_dir = Path(ckpt_dir)
-    pointer = ckpt_dir / LATEST
-    if not pointer.is_file():
-        # a kill between renaming the first checkpoint into place and writing LATEST:
-        # that checkpoint is complete (meta.json is written before the rename), use it
-        found = list_checkpoints(ckpt_dir)
-        return found[-1] if found else None
-    name = pointer.read_text().strip()
-    path = ckpt_dir / name
-    if not path.is_dir():
-        raise CheckpointError(f"{pointer}: points at {name!r}, which does not exist")
-    return path
+    """The latest complete checkpoint, or None when there is none."""
+    found = list_checkpoints(ckpt_dir)
+    return found[-1] if found else None
 
 
 def save(
@@ -170,40 +183,11 @@ def save(
     extra: dict | None = None,
     keep: int = 3,
 ) -> Path:
-    """Write one checkpoint atomically, point LATEST at it, keep the newest `keep`."""
-    ckpt_dir = Path(ckpt_dir).resolve()  # orbax wants absolute paths
-    ckpt_dir.mkdir(parents=True, exist_ok=True)
-    name = f"{PREFIX}{int(update):08d}"
-    final = ckpt_dir / name
-    # temp folders of saves that were killed (another pid) would otherwise pile up
-    for stale in ckpt_dir.glob(f"{PREFIX}*.tmp-*"):
-        shutil.rmtree(stale, ignore_errors=True)
-    tmp = ckpt_dir / f"{name}.tmp-{os.getpid()}"
-    try:
-        _write_folder(tmp, state, config, update, env_steps, extra)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)  # disk full etc.: leave nothing half-written
-        raise
-    if final.exists():  # re-saving the same update (e.g. SIGINT right after a save)
-        shutil.rmtree(final)
-    os.rename(tmp, final)
-    pointer_tmp = ckpt_dir / f"{LATEST}.tmp-{os.getpid()}"
-    try:
-        pointer_tmp.write_text(name + "\n")
-        os.replace(pointer_tmp, ckpt_dir / LATEST)
-    finally:
-        pointer_tmp.unlink(missing_ok=True)
-    for old in list_checkpoints(ckpt_dir)[:-keep]:
-        if old.name != name:
-            shutil.rmtree(old, ignore_errors=True)
-    return final
-
-
-def _write_folder(tmp: Path, state, config, update: int, env_steps: int, extra) -> None:
-    tmp.mkdir()
+    """Write the checkpoint of `update` (orbax: atomically; the newest `keep` are kept).
+    A checkpoint of that update already there (SIGINT right after a save) is the same
+    state and is kept as it is."""
+    ckpt_dir = Path(ckpt_dir)
     leaves, table = _leaf_table(state)
-    ocp, checkpointer = _checkpointer()
-    checkpointer.save(tmp / "state", args=ocp.args.StandardSave(_as_tree(leaves)))
     meta = {
         "format": "rsajax-train-checkpoint",
         "version": FORMAT_VERSION,
@@ -217,9 +201,23 @@ def _write_folder(tmp: Path, state, config, update: int, env_steps: int, extra) 
         "sha256": _digest(leaves),
         "extra": extra or {},
     }
-    config_lib.save(config, tmp / "config.yaml")
-    # meta.json last: list_checkpoints counts a folder as complete only when it has one
-    (tmp / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
+    manager = _manager(ckpt_dir, keep)
+    try:
+        if int(update) not in manager.all_steps():
+            args = ocp.args.Composite(
+                state=ocp.args.StandardSave(_as_tree(leaves)), meta=ocp.args.JsonSave(meta)
+            )
+            manager.save(int(update), args=args, force=True)
+            manager.wait_until_finished()
+    except BaseException:
+        # disk full etc.: leave no half-written folder (orbax clears it only at the next
+        # save, and a resume must not meet it first)
+        for tmp in ckpt_dir.glob(f"{PREFIX}{int(update):08d}.*"):
+            shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    finally:
+        manager.close()
+    return _step_dir(ckpt_dir, update)
 
 
 def _with_defaults(saved: dict) -> dict:
@@ -255,7 +253,12 @@ def config_differences(saved: dict, current: dict) -> list[str]:
 def read_meta(path: str | Path) -> dict:
     """The meta.json of a checkpoint folder (CheckpointError when unreadable)."""
     path = Path(path)
-    meta_path = path / "meta.json"
+    meta_path = path / "meta" / META_FILE
+    if not meta_path.exists() and (path / META_FILE).exists():
+        raise CheckpointError(
+            f"checkpoint {path}: format version 1 (the layout before orbax's CheckpointManager); "
+            f"this code reads {FORMAT_VERSION}: export its copilot with the commit that wrote it"
+        )
     try:
         meta = json.loads(meta_path.read_text())
     except (OSError, ValueError) as err:
@@ -301,13 +304,16 @@ def restore(path: str | Path, template: Any, config: config_lib.TrainConfig) -> 
             f"expected {table[first] if first < len(table) else None}; written by commit "
             f"{meta.get('git_commit')}, now {git_commit()})"
         )
-    ocp, checkpointer = _checkpointer()
     # host (numpy) targets: restored on this process alone, whatever devices the run spans
     abstract = _as_tree([np.zeros(tuple(t["shape"]), np.dtype(t["dtype"])) for t in table])
+    manager = _manager(path.parent)
     try:
-        restored = checkpointer.restore(path / "state", args=ocp.args.StandardRestore(abstract))
+        args = ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
+        restored = manager.restore(int(meta["update"]), args=args)["state"]
     except Exception as err:  # orbax/tensorstore raise many types for damaged files
         raise CheckpointError(f"checkpoint {path}: state unreadable ({err})") from err
+    finally:
+        manager.close()
     leaves = [np.asarray(restored[f"leaf_{i:05d}"]) for i in range(len(table))]
     if _digest(leaves) != meta.get("sha256"):
         raise CheckpointError(f"checkpoint {path}: state does not match its SHA-256 (corrupt)")

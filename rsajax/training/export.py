@@ -35,8 +35,8 @@ class ExportError(RuntimeError):
 def restore_run(run_dir: str | Path, checkpoint: str | Path | None = None) -> tuple[Any, Any, Path]:
     """(config, train state, checkpoint folder) of a run's latest (or given) checkpoint.
 
-    The config is the one saved beside the checkpoint, so the state is rebuilt exactly
-    as it was trained (world, pilot, env count) without compiling anything."""
+    The config is the one the checkpoint records (its meta), so the state is rebuilt
+    exactly as it was trained (world, pilot, env count) without compiling anything."""
 
     run_dir = Path(run_dir)
     if checkpoint is None:
@@ -47,10 +47,10 @@ def restore_run(run_dir: str | Path, checkpoint: str | Path | None = None) -> tu
             raise ExportError(f"{run_dir}: holds no complete checkpoint under checkpoints/")
     else:
         path = Path(checkpoint)
-    config_path = path / "config.yaml"
-    if not config_path.is_file():
-        raise ExportError(f"{path}: no config.yaml beside the checkpoint")
-    config = config_lib.load(config_path)
+    try:
+        config = config_lib.from_dict(ckpt.read_meta(path)["config"])
+    except (ckpt.CheckpointError, config_lib.ConfigError) as error:
+        raise ExportError(f"{path}: no usable config in the checkpoint ({error})") from error
     trainer = crppo.make_trainer(config)
     template = jax.eval_shape(trainer.init, jax.random.PRNGKey(config.seed))
     try:
