@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from rsajax.console import to_console
-from rsajax.io import release as rsa
+from rsajax.io import torch_pickle
 from rsajax.io.convert import ConvertError, convert_release
 
 __all__ = ["main"]
@@ -26,7 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         manifest = convert_release(args.src, args.dst)
-    except (ConvertError, rsa.CheckpointError) as exc:
+    except (ConvertError, torch_pickle.CheckpointError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     for entry in manifest["models"]:

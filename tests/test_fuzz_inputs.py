@@ -26,7 +26,7 @@ from rsajax import config as C
 from rsajax import train
 from rsajax.io import checkpoints as ckpt
 from rsajax.io import model_files as checkpoint_io
-from rsajax.io import release as rsa
+from rsajax.io import torch_pickle
 from rsajax.pilots import bc
 
 SETTINGS = settings(
@@ -379,8 +379,8 @@ def test_damaged_release_checkpoints_raise_checkpoint_error(tmp_path, data):
     path = tmp_path / "damaged.pt"
     path.write_bytes(_mutate(source.read_bytes(), data))
     try:
-        tree = rsa.read_checkpoint(path)
-    except rsa.CheckpointError as err:
+        tree = torch_pickle.read_checkpoint(path)
+    except torch_pickle.CheckpointError as err:
         assert str(path) in str(err) or "damaged.pt" in str(err)
         return
     assert isinstance(tree, dict)

@@ -133,7 +133,8 @@ def test_spec_table_equals_world_module_constants(world):
 def test_release_stores_the_spec_normalisation(world, file):
     # The RL checkpoints keep the normalising wrapper's fixed mean/std (std already floored
     # at 0.01); they must be the spec's to its 4 decimals.
-    from rsajax.io.release import obs_stats_of_checkpoint, read_checkpoint
+    from rsajax.io.release import obs_stats_of_checkpoint
+    from rsajax.io.torch_pickle import read_checkpoint
 
     mean, std = obs_stats_of_checkpoint(read_checkpoint(RELEASE / file))
     ref_mean, ref_scale = pilots.obs_normalisation(world)
@@ -428,7 +429,7 @@ def test_pilots_vmap_over_probabilities():
 
 @needs_release
 def test_release_lunar_expert_equals_numpy_forward():
-    from rsajax.io.release import read_checkpoint
+    from rsajax.io.torch_pickle import read_checkpoint
 
     path = RELEASE / "lunar_lander_agent/ckpts/001000000.pt"
     pilot = pilots.release_lunar_expert(path)
@@ -444,7 +445,7 @@ def test_release_lunar_expert_equals_numpy_forward():
 
 @needs_release
 def test_release_drone_expert_equals_numpy_forward():
-    from rsajax.io.release import read_checkpoint
+    from rsajax.io.torch_pickle import read_checkpoint
 
     path = RELEASE / "drone_reacher_agent/ckpts/010485760.pt"
     pilot = pilots.release_drone_expert(path)

@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rsajax.io.release import obs_stats_of_checkpoint, read_checkpoint
+from rsajax.io.release import obs_stats_of_checkpoint
+from rsajax.io.torch_pickle import read_checkpoint
 from rsajax.pilots.surrogates import obs_normalisation
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"

@@ -21,7 +21,8 @@ import numpy as np
 import pytest
 
 from rsajax.io import release as rsa
-from rsajax.io.release import CheckpointError
+from rsajax.io import torch_pickle
+from rsajax.io.torch_pickle import CheckpointError
 
 SHARED = Path(__file__).parents[2] / "shared"
 RELEASE = SHARED / "rsa_release"
@@ -295,7 +296,7 @@ def test_bc_files_key_sets_and_forward(pattern):
     files = release_files(pattern)
     n_in, n_act = (9, 2) if "lunar" in pattern else (15, 4)
     for path in files:
-        ckpt = rsa.read_checkpoint(path)
+        ckpt = torch_pickle.read_checkpoint(path)
         assert set(ckpt) == {"model", "opt", "sampler", "t", "epochs", "ob_mean", "ob_std", "_rng"}
         state = ckpt["model"]
         assert set(state) == {
@@ -322,7 +323,7 @@ def test_lunar_expert_forward():
     from rsajax.models.networks import TanhPolicy
 
     path = RELEASE / LUNAR_EXPERT
-    ckpt = rsa.read_checkpoint(path)
+    ckpt = torch_pickle.read_checkpoint(path)
     assert {"pi", "qf1", "qf2", "target_pi", "env", "t"} <= set(ckpt)
     assert set(ckpt["pi"]) == {
         f"base.{p}.{w}" for p in ("fc1", "fc2", "dist.linear") for w in ("weight", "bias")
@@ -341,7 +342,7 @@ def test_drone_expert_forward():
     from rsajax.models.networks import GaussianPolicy, ValueNet
 
     path = RELEASE / DRONE_EXPERT
-    state = rsa.read_checkpoint(path)["pi"]
+    state = torch_pickle.read_checkpoint(path)["pi"]
     assert len(state) == 14
     policy, value = rsa.load_drone_expert(path, with_value=True)
     assert rsa.load_drone_expert(path)["params"].keys() == policy["params"].keys()
@@ -358,7 +359,7 @@ def test_copilot_forward_and_lambda(world):
     from rsajax.models.networks import GaussianPolicy, ValueNet
 
     path = RELEASE / COPILOTS[world]
-    ckpt = rsa.read_checkpoint(path)
+    ckpt = torch_pickle.read_checkpoint(path)
     copilot = rsa.load_copilot(path)
     n_in, n_act = (33, 2) if world == "lunar" else (19, 4)
     assert copilot["world"] == world
@@ -400,7 +401,7 @@ def test_offsets_strides_dtypes_and_byte_order(tmp_path, fmt, byteorder):
         "nested": {"list": [1, 2.5, "x"], "tuple": (None, True)},
     }
     path = write_torch_file(tmp_path / "t.pt", obj, fmt=fmt, byteorder=byteorder)
-    got = rsa.read_checkpoint(path)
+    got = torch_pickle.read_checkpoint(path)
     np.testing.assert_array_equal(got["transposed"], w.T)
     assert got["transposed"].dtype == np.float64
     np.testing.assert_array_equal(got["offset"], flat[5:11].reshape(2, 3))
@@ -415,7 +416,7 @@ def test_zip_with_other_record_prefix(tmp_path):
     path = write_torch_file(
         tmp_path / "m.pt", {"a": FakeTensor.of(np.eye(2, dtype=np.float32))}, prefix="mymodel"
     )
-    np.testing.assert_array_equal(rsa.read_checkpoint(path)["a"], np.eye(2))
+    np.testing.assert_array_equal(torch_pickle.read_checkpoint(path)["a"], np.eye(2))
 
 
 def test_written_bc_file_loads_and_matches_numpy(tmp_path):
@@ -462,7 +463,7 @@ def test_missing_key_and_wrong_shape(tmp_path, key, change, message):
 def test_tensor_past_end_of_storage_is_refused(tmp_path):
     path = write_torch_file(tmp_path / "oob.pt", {"a": FakeTensor(np.zeros(6), 2, (2, 3), (3, 1))})
     with pytest.raises(CheckpointError, match="past the end of storage"):
-        rsa.read_checkpoint(path)
+        torch_pickle.read_checkpoint(path)
 
 
 def test_truncated_random_and_missing_files(tmp_path):
@@ -472,18 +473,18 @@ def test_truncated_random_and_missing_files(tmp_path):
         cut = tmp_path / f"cut{n}.pt"
         cut.write_bytes(data[:n])
         with pytest.raises(CheckpointError, match="cut"):
-            rsa.read_checkpoint(cut)
+            torch_pickle.read_checkpoint(cut)
     noisy = tmp_path / "random.pt"
     noisy.write_bytes(np.random.default_rng(0).bytes(5000))
     with pytest.raises(CheckpointError, match="random.pt"):
-        rsa.read_checkpoint(noisy)
+        torch_pickle.read_checkpoint(noisy)
     with pytest.raises(CheckpointError, match="cannot read"):
-        rsa.read_checkpoint(tmp_path / "absent.pt")
+        torch_pickle.read_checkpoint(tmp_path / "absent.pt")
     zgood = write_torch_file(tmp_path / "z.pt", {"model": as_fake(bc_state())})
     zcut = tmp_path / "zcut.pt"
     zcut.write_bytes(zgood.read_bytes()[: len(zgood.read_bytes()) - 200])
     with pytest.raises(CheckpointError, match="zcut"):
-        rsa.read_checkpoint(zcut)
+        torch_pickle.read_checkpoint(zcut)
 
 
 @needs_release
@@ -541,7 +542,7 @@ def test_malicious_pickle_is_refused_and_not_run(tmp_path, name, fmt):
         else:
             path.write_bytes(body)
         with pytest.raises(CheckpointError, match="refused global") as info:
-            rsa.read_checkpoint(path)
+            torch_pickle.read_checkpoint(path)
         assert str(path) in str(info.value)
         assert not marker.exists()
 
@@ -552,7 +553,7 @@ def test_malicious_header_pickle_is_refused(tmp_path):
     path = tmp_path / "evil.pt"
     path.write_bytes(pickle.dumps(_Exploit(os.system, f"touch {marker}"), protocol=2))
     with pytest.raises(CheckpointError, match=r"refused global (posix|os|nt)\.system"):
-        rsa.read_checkpoint(path)
+        torch_pickle.read_checkpoint(path)
     assert not marker.exists()
 
 
@@ -562,11 +563,11 @@ def test_allowed_globals_cannot_be_abused(tmp_path):
     path = tmp_path / "obj.pt"
     path.write_bytes(body)
     with pytest.raises(CheckpointError, match="numpy dtype"):
-        rsa.read_checkpoint(path)
+        torch_pickle.read_checkpoint(path)
     body = b"\x80\x02c_codecs\nencode\nX\x01\x00\x00\x00xX\x05\x00\x00\x00rot13\x86R."
     path.write_bytes(body)
     with pytest.raises(CheckpointError, match="_codecs.encode"):
-        rsa.read_checkpoint(path)
+        torch_pickle.read_checkpoint(path)
 
 
 def test_hostile_payload_is_live_under_plain_pickle(tmp_path):
@@ -697,4 +698,4 @@ def test_absurd_sizes_are_refused_before_allocating(tmp_path):
         tmp_path / "big.pt", {"a": FakeTensor(np.zeros(1), 0, (2**20, 2**20), (0, 0))}
     )
     with pytest.raises(CheckpointError, match="too large"):
-        rsa.read_checkpoint(path)
+        torch_pickle.read_checkpoint(path)

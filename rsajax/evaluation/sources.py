@@ -17,7 +17,7 @@ from rsajax import config as config_lib
 from rsajax.envs import make
 from rsajax.evaluation.rollout import Copilot, EvaluationError, SourcedPilot
 from rsajax.io.model_files import ModelFileError, load_model
-from rsajax.io.release import CheckpointError
+from rsajax.io.torch_pickle import CheckpointError
 from rsajax.models import copilot as cp
 from rsajax.pilots import factory as pilot_factory
 from rsajax.training.run_folder import BEST_COPILOT_FILE, COPILOT_FILE

@@ -25,6 +25,7 @@ import re
 from pathlib import Path
 
 from rsajax.io import release as rsa
+from rsajax.io import torch_pickle
 from rsajax.io.atomic import write_atomically
 from rsajax.io.model_files import ModelFileError, save_model
 
@@ -101,7 +102,7 @@ def _plan(src: Path) -> list[tuple[str, str, str, Path]]:
 
 
 def _convert_one(kind: str, world: str, path: Path) -> tuple[dict, dict]:
-    ckpt = rsa.read_checkpoint(path)
+    ckpt = torch_pickle.read_checkpoint(path)
     header: dict = {"kind": kind, "world": world, "source": path.name, "sha256": _sha256(path)}
     obs = _obs_note(ckpt)
     if obs is not None:

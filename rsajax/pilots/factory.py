@@ -30,7 +30,8 @@ import jax.numpy as jnp
 from rsajax.config import REPO_ROOT, ConfigError
 from rsajax.envs import make
 from rsajax.envs.affine import ACTION_SIZE, expert_action
-from rsajax.io.release import CheckpointError, load_bc_pilot
+from rsajax.io.release import load_bc_pilot
+from rsajax.io.torch_pickle import CheckpointError
 from rsajax.pilots import expert_files as experts
 from rsajax.pilots import surrogates as pilots
 

@@ -34,7 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from rsajax.io.release import CheckpointError, load_bc_pilot, load_drone_expert, load_lunar_expert
+from rsajax.io.release import load_bc_pilot, load_drone_expert, load_lunar_expert
+from rsajax.io.torch_pickle import CheckpointError
 from rsajax.models.networks import GaussianPolicy, TanhPolicy, gaussian_sample
 
 __all__ = [
