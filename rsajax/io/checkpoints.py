@@ -139,7 +139,7 @@ def _manager(ckpt_dir: Path, keep: int | None = None) -> ocp.CheckpointManager:
         step_prefix=PREFIX.rstrip("_"),
         step_format_fixed_length=8,
         create=keep is not None,
-        read_only=keep is None,
+        # a reader never saves; not read_only, whose warnings would reach the console
         cleanup_tmp_directories=keep is not None,
         enable_async_checkpointing=False,
         save_root_metadata=False,
