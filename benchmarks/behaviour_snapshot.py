@@ -104,6 +104,7 @@ def record_pilots(out: Path, lunar: bool) -> None:
     from rsajax import config as C
     from rsajax.evaluation import sources
     from rsajax.training import crppo
+    from rsajax.training import spec as train_spec
 
     def roll(pilot, obs_size, n=3, steps=6):
         obs = jax.random.normal(jax.random.PRNGKey(7), (steps, n, obs_size), jnp.float32)
@@ -161,7 +162,7 @@ def record_pilots(out: Path, lunar: bool) -> None:
         if not name.startswith("lunar"):
             overrides = [*overrides, "env.fuel_term=false"]  # the lander's term alone
         config = C.load(None, overrides)
-        world, params = crppo.make_config_world(config.env)
+        world, params = train_spec.make_config_world(config.env)
         if hasattr(crppo, "make_pilot"):  # before issue 22's pilot factory
             pilot = crppo.make_pilot(config, world, params)
         else:

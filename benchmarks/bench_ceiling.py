@@ -71,9 +71,9 @@ def _networks(config, pilot=None):
 
     from rsajax.models import copilot as cp
     from rsajax.pilots import factory as pilot_factory
-    from rsajax.training import crppo
+    from rsajax.training import spec as train_spec
 
-    world, params = crppo.make_config_world(config.env)
+    world, params = train_spec.make_config_world(config.env)
     if pilot is None:
         pilot = pilot_factory.pilot_from_config(config, params)
     family = cp.world_family(config.env.name)

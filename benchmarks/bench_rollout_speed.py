@@ -43,9 +43,10 @@ def make_rollout(config, pilot=None):
     from rsajax.models.networks import gaussian_log_prob, gaussian_sample
     from rsajax.pilots import factory as pilot_factory
     from rsajax.pilots import surrogates as pilots
-    from rsajax.training import crppo, losses
+    from rsajax.training import losses
+    from rsajax.training import spec as train_spec
 
-    world, params = crppo.make_config_world(config.env)  # as the trainer steps it
+    world, params = train_spec.make_config_world(config.env)  # as the trainer steps it
     family = cp.world_family(config.env.name)
     if pilot is None:
         pilot = pilot_factory.pilot_from_config(config, params)
@@ -83,7 +84,7 @@ def make_rollout(config, pilot=None):
             stepped = core.batched_autoreset_step(world, env_state, applied, params)
         reward = stepped.reward
         if fuel:
-            reward = reward + crppo.fuel_term(applied, pilot_action)
+            reward = reward + train_spec.fuel_term(applied, pilot_action)
         truncated = stepped.info["truncated"]
 
         def truncation_values(_):

@@ -291,7 +291,7 @@ class TrainConfig:
 
 
 # Keys in which the members of one sweep may differ: the trainer reads them from the
-# train state (rsajax.training.crppo.Hyper) or the pilot union (any pilot.* key: each distinct
+# train state (rsajax.training.spec.Hyper) or the pilot union (any pilot.* key: each distinct
 # pilot section is a member of the union), so one compile serves all members.
 SWEEPABLE_KEYS = (
     "seed",

@@ -6,7 +6,7 @@
 A sweep file (`rsajax.config.SweepConfig`) names member presets and seeds. The members
 may differ only in `rsajax.config.SWEEPABLE_KEYS` (the pilot, the threshold d, the
 learning rates, the entropy coefficient, the seed): those live in each member's train
-state (`rsajax.training.crppo.Hyper`) and the pilots sit behind one union pilot
+state (`rsajax.training.spec.Hyper`) and the pilots sit behind one union pilot
 (`rsajax.pilots.surrogates.union`), so a single compile of the trainer is vmapped over all of
 them and every update of every member runs in one jitted chunk. Under the vmap each
 step evaluates every distinct pilot and selects each member's: a few MLPs more per step

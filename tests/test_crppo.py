@@ -13,6 +13,7 @@ from rsajax.envs import core
 from rsajax.models import copilot as cp
 from rsajax.pilots import factory as pilot_factory
 from rsajax.training import crppo
+from rsajax.training import spec as train_spec
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from tiny_affine import TINY_AFFINE  # noqa: E402
@@ -185,7 +186,7 @@ def test_fuel_term_by_hand():
     # pilot (0, 0), applied (1, 1): min(0, 0.3 + 0.03) = 0 (R_general already charges it)
     pilot = jnp.asarray([[1.0, 0.0], [0.0, 0.0]])
     applied = jnp.asarray([[0.0, 0.75], [1.0, 1.0]])
-    np.testing.assert_allclose(crppo.fuel_term(applied, pilot), [-0.2775, 0.0], rtol=1e-6)
+    np.testing.assert_allclose(train_spec.fuel_term(applied, pilot), [-0.2775, 0.0], rtol=1e-6)
 
 
 def test_released_copilot_loads():
@@ -355,9 +356,9 @@ def test_elapsed_steps_truncate_that_much_sooner(world_name):
 def test_config_world_carries_the_solver_unroll():
     # the one place the trainer, the sweep and the rollout/ceiling benchmarks get their
     # world from, so a benchmark with --set env.solver_unroll=k steps what training does
-    _, params = crppo.make_config_world(C.load(None, ["env.solver_unroll=3"]).env)
+    _, params = train_spec.make_config_world(C.load(None, ["env.solver_unroll=3"]).env)
     assert (params.sweep_unroll, params.position_unroll) == (3, 3)
-    default = crppo.make_config_world(C.load(None, []).env)[1]
+    default = train_spec.make_config_world(C.load(None, []).env)[1]
     assert (default.sweep_unroll, default.position_unroll) == (1, 1)
 
 

@@ -25,6 +25,7 @@ from rsajax.io.model_files import load_model
 from rsajax.models import copilot as cp
 from rsajax.pilots import surrogates as pilots
 from rsajax.training import crppo, losses
+from rsajax.training import spec as train_spec
 from rsajax.training import sweep as sweep_lib
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -138,14 +139,14 @@ def test_defaults_validation_and_hyper():
             C.load(None, [f"{key}=original"])
     with pytest.raises(C.ConfigError, match=r"pilot\.shared_draws"):
         C.load(None, ["pilot.kind=expert", "pilot.shared_draws=true"])
-    h = crppo.hyper_from_config(tiny())
+    h = train_spec.hyper_from_config(tiny())
     assert [float(x) for x in (h.bootstrap_time_limit, h.separate_loss, h.goal_visible)] == [
         1.0,
         0.0,
         0.0,
     ]
     assert float(h.gamma) == pytest.approx(0.99) and float(h.lambda_init) == 20.0
-    h = crppo.hyper_from_config(
+    h = train_spec.hyper_from_config(
         tiny(
             "ppo.time_limit=terminal",
             "ppo.loss_form=separate",

@@ -21,6 +21,7 @@ from tiny_affine import TINY_AFFINE
 
 from rsajax import config as C
 from rsajax.training import crppo
+from rsajax.training import spec as train_spec
 
 # 14 updates: 2 of value-only warm-up, then policy updates with lambda frozen, from
 # update 4 (192 env steps) lambda updates too, and in update 13 the episodes reach the
@@ -34,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 from rsajax import config as C
 from rsajax.training import crppo
+from rsajax.training import spec as train_spec
 
 overrides = json.loads(sys.argv[1])
 assert jax.device_count() == 2, jax.devices()
@@ -140,8 +142,8 @@ RTOL, ATOL = 1e-6, 1e-6
 
 def test_two_devices_train_as_one(two_devices):
     one, two = two_devices["metrics_one"], two_devices["metrics_two"]
-    assert set(one) == set(crppo.METRIC_NAMES) == set(two)
-    for name in crppo.METRIC_NAMES:
+    assert set(one) == set(train_spec.METRIC_NAMES) == set(two)
+    for name in train_spec.METRIC_NAMES:
         np.testing.assert_allclose(two[name], one[name], rtol=RTOL, atol=ATOL, err_msg=name)
     # counts are sums of 0/1 flags: exact in any order
     for name in ("update", "env_steps", "episodes", "warmup", "lambda_frozen"):
@@ -164,7 +166,7 @@ def test_two_devices_train_as_one_with_a_reset_pool():
     r = _run_child(OVERRIDES + ["env.reset_pool=8", "env.stagger_start=true"])
     one, two = r["metrics_one"], r["metrics_two"]
     assert sum(one["episodes"]) > 0  # episodes ended and took pool entries
-    for name in crppo.METRIC_NAMES:
+    for name in train_spec.METRIC_NAMES:
         np.testing.assert_allclose(two[name], one[name], rtol=RTOL, atol=ATOL, err_msg=name)
     for a, b in zip(r["params_one"], r["params_two"], strict=True):
         np.testing.assert_allclose(b, a, rtol=RTOL, atol=ATOL)

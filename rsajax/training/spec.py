@@ -6,32 +6,37 @@ rsajax.training.crppo.
 """
 
 from __future__ import annotations
+
 import dataclasses
-import functools
 from typing import Any, NamedTuple
+
 import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
-from rsajax.config import LogConfig, TrainConfig, derived
+
+from rsajax.config import TrainConfig, derived
 from rsajax.envs import core
 from rsajax.envs import make as make_world
 from rsajax.envs.core import (
-    any_across,
-    batched_autoreset_step,
     make_reset_pool,
-    pooled_autoreset_step,
 )
 from rsajax.envs.lunar import engine_powers
 from rsajax.models import copilot as cp
-from rsajax.models import shared_control
-from rsajax.models.networks import gaussian_entropy, gaussian_log_prob, gaussian_sample
 from rsajax.pilots import factory as pilot_factory
 from rsajax.pilots import surrogates as pilots
 from rsajax.training import losses, sharding
 from rsajax.training.sharding import env_mesh
 
-__all__ = ["TrainState", "Hyper", "hyper_from_config", "Trainer", "make_config_world", "fuel_term", "METRIC_NAMES"]
+__all__ = [
+    "TrainState",
+    "Hyper",
+    "hyper_from_config",
+    "Trainer",
+    "make_config_world",
+    "fuel_term",
+    "METRIC_NAMES",
+]
 
 
 @struct.dataclass

@@ -18,6 +18,7 @@ from rsajax.io.atomic import write_atomically
 from rsajax.pilots import factory as pilot_factory
 from rsajax.pilots import surrogates as pilots
 from rsajax.training import crppo
+from rsajax.training import spec as train_spec
 from rsajax.training.driver import Job, device_line, drive, format_progress
 from rsajax.training.export import ExportError, write_copilot
 from rsajax.training.run_folder import (
@@ -52,7 +53,7 @@ class SweepTrainer:
         self.names = [name for name, _ in runs]
         self.configs = [config for _, config in runs]
         first = self.configs[0]
-        world, world_params = crppo.make_config_world(first.env)
+        world, world_params = train_spec.make_config_world(first.env)
         # one pilot per distinct pilot section, shared by the runs that ask for it
         sections: list[dict] = []
         built = []
@@ -67,7 +68,7 @@ class SweepTrainer:
         self.trainer = crppo.make_trainer(first, pilot=pilot, axis_name=RUNS_AXIS)
         self.n_updates = self.trainer.n_updates
         hypers = [
-            crppo.hyper_from_config(c, i if len(built) > 1 else 0)
+            train_spec.hyper_from_config(c, i if len(built) > 1 else 0)
             for c, i in zip(self.configs, self.pilot_index, strict=True)
         ]
         self.hypers = jax.tree.map(lambda *xs: jnp.stack(xs), *hypers)
