@@ -21,5 +21,5 @@ max_grad_norm: 1.0
 hidden: [256, 256]
 value_hidden: [256, 256]
 num_evals: 25
-# tumbling gives angular rates of hundreds of standard deviations (see rsajax/experts.py)
+# tumbling gives angular rates of hundreds of standard deviations (see rsajax/pilots/expert_training.py)
 input_clip: 10.0
