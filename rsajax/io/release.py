@@ -203,17 +203,23 @@ def obs_stats_of_checkpoint(ckpt: dict) -> tuple[np.ndarray, np.ndarray] | None:
     return None
 
 
+def _policy_state(path: Path, kind: str, names: dict[str, str], key: str) -> dict:
+    """The torch-style state dict of a model's policy: from a converted model file of
+    `kind` (its "policy" tree, renamed by `names`), or from the release checkpoint's
+    entry `key`."""
+    if _is_model_file(path):
+        _, trees = _model_file(path, kind)
+        return _flax_to_state_dict(trees.get("policy"), names, str(path))
+    return _sub_state(read_checkpoint(path), key, str(path))
+
+
 def load_bc_pilot(path: str | os.PathLike, world: str | None = None) -> dict:
     """BC pilot (release ``.pt`` key ``model``, or a converted ``bc_pilot`` file) ->
     ``{"params": ...}`` for ``GaussianPolicy(A, hidden=(128, 128))``; input the first 9
     (lunar, A = 2) or 15 (drone, A = 4) normalised observation values."""
     path = Path(path)
     where = str(path)
-    if _is_model_file(path):
-        _, trees = _model_file(path, "bc_pilot")
-        state = _flax_to_state_dict(trees.get("policy"), _BC_NAMES, where)
-    else:
-        state = _sub_state(read_checkpoint(path), "model", where)
+    state = _policy_state(path, "bc_pilot", _BC_NAMES, "model")
     found = _world_of(_first_in_size(state, "fc1.weight", where), BC_LAYOUTS, where, "BC pilot")
     _check_world(world, found, where)
     in_size, action_size = BC_LAYOUTS[found]
@@ -224,13 +230,8 @@ def load_lunar_expert(path: str | os.PathLike) -> dict:
     """TD3 lunar expert (release key ``pi``, or a converted ``lunar_expert`` file) ->
     ``{"params": ...}`` for ``TanhPolicy(2, hidden=(256, 256))`` on 9 normalised values."""
     path = Path(path)
-    where = str(path)
-    if _is_model_file(path):
-        _, trees = _model_file(path, "lunar_expert")
-        state = _flax_to_state_dict(trees.get("policy"), _TD3_NAMES, where)
-    else:
-        state = _sub_state(read_checkpoint(path), "pi", where)
-    return lunar_expert_params_from_state_dict(state, EXPERT_LAYOUTS["lunar"][0], where)
+    state = _policy_state(path, "lunar_expert", _TD3_NAMES, "pi")
+    return lunar_expert_params_from_state_dict(state, EXPERT_LAYOUTS["lunar"][0], str(path))
 
 
 def _load_actor_critic(path: Path, kind: str, in_size: int, action_size: int) -> tuple:
@@ -265,11 +266,7 @@ def load_copilot(path: str | os.PathLike, world: str | None = None) -> dict:
     """
     path = Path(path)
     where = str(path)
-    if _is_model_file(path):
-        _, trees = _model_file(path, "copilot")
-        state = _flax_to_state_dict(trees.get("policy"), _AC_POLICY_NAMES, where)
-    else:
-        state = _sub_state(read_checkpoint(path), "pi", where)
+    state = _policy_state(path, "copilot", _AC_POLICY_NAMES, "pi")
     found = _world_of(
         _first_in_size(state, "base.fc1.weight", where), COPILOT_LAYOUTS, where, "copilot"
     )
