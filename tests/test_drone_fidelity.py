@@ -95,13 +95,6 @@ _PAPER = {
 }
 
 
-# The one gated row MJX + quirk misses (docs/drone.md, "Acceptance"): the laggy expert
-# crashes less than the paper says (0.177 measured, seed 0, 1000 episodes; the reference
-# integrator gives 0.19, the paper 0.234). Asserted as measured, within two standard
-# errors (0.012 near 0.18), so a change of the world or the pilot either way fails.
-_MEASURED_CRASH = {("none", "laggy"): 0.177}
-
-
 @pytest.mark.slow
 @_needs_release
 @pytest.mark.parametrize(
@@ -110,16 +103,13 @@ _MEASURED_CRASH = {("none", "laggy"): 0.177}
 )
 def test_table2_rates_with_the_reference_coriolis_quirk(row):
     """MJX with coriolis_quirk = 1 (the paper's simulator's dynamics): success and crash
-    within 0.05 of Table II on 1000 episodes, except the laggy row's crash rate, which
-    holds its documented measurement (`_MEASURED_CRASH`)."""
+    within 0.05 of Table II on 1000 episodes. The laggy row is the closest call (seed 0:
+    0.715 / 0.188 against 0.676 / 0.234, docs/drone.md); it used to be a non-strict xfail,
+    which passed whatever it measured."""
     got = _rates("mjx_quirk", row)
     success, crash = _PAPER[row]
     assert abs(got["success"] - success) <= 0.05
-    if row in _MEASURED_CRASH:
-        assert abs(got["crash"] - _MEASURED_CRASH[row]) <= 0.025
-        assert crash - got["crash"] > 0.05  # still the documented miss, not within 0.05
-    else:
-        assert abs(got["crash"] - crash) <= 0.05
+    assert abs(got["crash"] - crash) <= 0.05
 
 
 @pytest.mark.slow
