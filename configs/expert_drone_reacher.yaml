@@ -1,5 +1,5 @@
 # Brax PPO settings for the Drone Reacher expert (python -m rsajax.experts train
-# --env drone_reacher); fields: rsajax.experts.ExpertConfig, unknown keys are errors.
+# --env drone_reacher); fields: rsajax.pilots.expert_training.ExpertConfig, unknown keys are errors.
 # Sized for a GPU: 262,144 env steps per update (2048 envs x 32 steps x 4 unrolls),
 # 32 minibatches x 4 passes = 128 gradient steps per update.
 env: drone_reacher
@@ -21,5 +21,5 @@ max_grad_norm: 1.0
 hidden: [256, 256]
 value_hidden: [256, 256]
 num_evals: 25
-# tumbling gives angular rates of hundreds of standard deviations (see rsajax/experts.py)
+# tumbling gives angular rates of hundreds of standard deviations (see rsajax/pilots/expert_training.py)
 input_clip: 10.0

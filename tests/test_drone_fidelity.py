@@ -99,23 +99,13 @@ _PAPER = {
 @_needs_release
 @pytest.mark.parametrize(
     "row",
-    [
-        pytest.param(
-            ("none", "laggy"),
-            marks=pytest.mark.xfail(
-                reason="measured crash 0.177 vs paper 0.234 (MJX + quirk, 1000 episodes); "
-                "the reference integrator gives 0.19; see docs/drone.md",
-                strict=False,
-            ),
-        ),
-        ("none", "noisy"),
-        ("none", "imitation"),
-        ("imitation", "imitation"),
-    ],
+    [("none", "laggy"), ("none", "noisy"), ("none", "imitation"), ("imitation", "imitation")],
 )
 def test_table2_rates_with_the_reference_coriolis_quirk(row):
     """MJX with coriolis_quirk = 1 (the paper's simulator's dynamics): success and crash
-    within 0.05 of Table II on 1000 episodes."""
+    within 0.05 of Table II on 1000 episodes. The laggy row is the closest call (seed 0:
+    0.715 / 0.188 against 0.676 / 0.234, docs/drone.md); it used to be a non-strict xfail,
+    which passed whatever it measured."""
     got = _rates("mjx_quirk", row)
     success, crash = _PAPER[row]
     assert abs(got["success"] - success) <= 0.05

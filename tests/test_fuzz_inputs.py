@@ -22,10 +22,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rsajax import bc, checkpoint_io, train
-from rsajax import checkpoint as ckpt
 from rsajax import config as C
-from rsajax.interop import rsa
+from rsajax import train
+from rsajax.io import checkpoints as ckpt
+from rsajax.io import model_files as checkpoint_io
+from rsajax.io import torch_pickle
+from rsajax.pilots import bc
 
 SETTINGS = settings(
     max_examples=40,
@@ -317,9 +319,9 @@ def test_checkpoint_meta_of_wrong_types_is_refused(tmp_path, small_checkpoint, m
     src, state, config = small_checkpoint
     dst = tmp_path / src.name
     shutil.copytree(src, dst)
-    meta = json.loads((dst / "meta.json").read_text())
+    meta = json.loads((dst / "meta" / "meta.json").read_text())
     meta_edit(meta)
-    (dst / "meta.json").write_text(json.dumps(meta))
+    (dst / "meta" / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(ckpt.CheckpointError, match="meta.json|not an rsajax"):
         ckpt.restore(dst, state, config)
 
@@ -377,8 +379,8 @@ def test_damaged_release_checkpoints_raise_checkpoint_error(tmp_path, data):
     path = tmp_path / "damaged.pt"
     path.write_bytes(_mutate(source.read_bytes(), data))
     try:
-        tree = rsa.read_checkpoint(path)
-    except rsa.CheckpointError as err:
+        tree = torch_pickle.read_checkpoint(path)
+    except torch_pickle.CheckpointError as err:
         assert str(path) in str(err) or "damaged.pt" in str(err)
         return
     assert isinstance(tree, dict)

@@ -35,6 +35,9 @@ from typing import Any, Protocol
 import numpy as np
 import yaml
 
+from rsajax.config import REPO_ROOT, read_yaml_mapping
+from rsajax.io.atomic import write_atomically
+
 __all__ = [
     "ACTION_NAMES",
     "KEY_BINDINGS",
@@ -57,7 +60,7 @@ __all__ = [
     "resolve_config_path",
 ]
 
-DEFAULT_CONFIG_PATH = Path(__file__).resolve().parents[1] / "configs" / "gamepad_default.yaml"
+DEFAULT_CONFIG_PATH = REPO_ROOT / "configs" / "gamepad_default.yaml"
 # Where `--calibrate` writes when no --gamepad-config is given, and where play looks next.
 USER_CONFIG_PATH = Path("~/.config/rsajax/gamepad.yaml").expanduser()
 
@@ -339,12 +342,7 @@ def load_mapping(family: str, path: str | Path | None = None) -> GamepadMapping:
         if path == DEFAULT_CONFIG_PATH:
             return default_mapping(family)
         raise FileNotFoundError(f"gamepad config {path} does not exist")
-    try:
-        doc = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ValueError(f"gamepad config {path} is not valid YAML: {e}") from e
-    if not isinstance(doc, dict):
-        raise ValueError(f"gamepad config {path} must be a mapping with lunar:/drone: sections")
+    doc = read_yaml_mapping(path, "gamepad config (lunar:/drone: sections)", ValueError)
     if family not in doc:
         return default_mapping(family)
     return mapping_from_dict(family, doc[family], str(path))
@@ -360,12 +358,11 @@ def save_mapping(mapping: GamepadMapping, path: str | Path) -> None:
             doc = loaded
     doc[mapping.family] = mapping_to_dict(mapping)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(
+    write_atomically(
+        path,
         "# rsajax gamepad mapping (written by `python -m rsajax.play --calibrate`)\n"
-        + yaml.safe_dump(doc, sort_keys=False)
+        + yaml.safe_dump(doc, sort_keys=False),
     )
-    tmp.replace(path)
 
 
 # ----------------------------------------------------------------------------- calibration
