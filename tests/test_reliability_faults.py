@@ -247,12 +247,45 @@ def test_a_killed_save_is_neither_listed_nor_resumed_from(finished_run, tmp_path
     assert updates_in_metrics(run_dir) == [1, 2, 3, 4]
 
 
-def test_a_checkpoint_of_the_old_layout_is_refused_naming_its_version(finished_run, tmp_path):
+def _as_version_1(path: Path) -> None:
+    """Rewrite a checkpoint folder in the layout before orbax's CheckpointManager:
+    meta.json (version 1) beside state/, no meta/ folder and no orbax step record."""
+    meta = json.loads((path / "meta" / "meta.json").read_text())
+    meta["version"] = 1
+    (path / "meta.json").write_text(json.dumps(meta))
+    shutil.rmtree(path / "meta")
+    (path / "_CHECKPOINT_METADATA").unlink(missing_ok=True)
+
+
+def test_a_checkpoint_of_the_old_layout_restores_the_same_state(finished_run, tmp_path):
+    """Runs checkpointed before the CheckpointManager (format version 1) still restore,
+    leaf for leaf; a version-1 layout claiming another version is refused naming it."""
     run_dir = copy_run(finished_run, tmp_path)
     path = ckpt.latest(run_dir / "checkpoints")
-    (path / "meta" / "meta.json").rename(path / "meta.json")  # meta.json beside state/
-    with pytest.raises(ckpt.CheckpointError, match="format version 1"):
+    config = C.load(run_dir / "config.yaml")
+    template = jax.eval_shape(crppo.make_trainer(config).init, jax.random.PRNGKey(config.seed))
+    new_state, _ = ckpt.restore(path, template, config)
+    _as_version_1(path)
+    assert ckpt.latest(run_dir / "checkpoints") == path
+    old_state, meta = ckpt.restore(path, template, config)
+    assert meta["version"] == 1
+    for a, b in zip(jax.tree.leaves(new_state), jax.tree.leaves(old_state), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    meta["version"] = 7
+    (path / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(ckpt.CheckpointError, match="format version 7"):
         ckpt.read_meta(path)
+
+
+def test_a_run_of_the_old_layout_resumes(finished_run, tmp_path):
+    run_dir = copy_run(finished_run, tmp_path)
+    ckpt_dir = run_dir / "checkpoints"
+    for path in ckpt.list_checkpoints(ckpt_dir):
+        _as_version_1(path)
+    argv = ["--run-dir", str(run_dir), "--resume", *sets("total_steps=256")]
+    assert train.main(argv) == 0
+    assert ckpt.latest(ckpt_dir).name == "update_00000004"
+    assert updates_in_metrics(run_dir) == [1, 2, 3, 4]
 
 
 # --------------------------------------------------------------------- NaN from the world

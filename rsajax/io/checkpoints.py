@@ -52,7 +52,7 @@ __all__ = [
 
 PREFIX = "update_"
 META_FILE = "meta.json"
-FORMAT_VERSION = 2  # 1: the hand-written layout (meta.json beside state/, a LATEST file)
+FORMAT_VERSION = 2  # written; 1 (meta.json beside state/, a LATEST file) is still read
 # keys a resumed run may change without changing what is being trained (n_devices only
 # changes the order of float32 sums across devices). Keys a checkpoint predates are
 # taken at their defaults (_with_defaults), not listed here.
@@ -250,15 +250,18 @@ def config_differences(saved: dict, current: dict) -> list[str]:
     return _config_differences(_with_defaults(saved), current)
 
 
+def _is_version_1(path: Path) -> bool:
+    """A checkpoint in the layout before orbax's CheckpointManager: meta.json beside
+    state/ (and a LATEST file in the folder above). Still read, so runs started before
+    the change resume and export; new checkpoints are always written as version 2."""
+    return not (path / "meta" / META_FILE).exists() and (path / META_FILE).exists()
+
+
 def read_meta(path: str | Path) -> dict:
     """The meta.json of a checkpoint folder (CheckpointError when unreadable)."""
     path = Path(path)
-    meta_path = path / "meta" / META_FILE
-    if not meta_path.exists() and (path / META_FILE).exists():
-        raise CheckpointError(
-            f"checkpoint {path}: format version 1 (the layout before orbax's CheckpointManager); "
-            f"this code reads {FORMAT_VERSION}: export its copilot with the commit that wrote it"
-        )
+    version_1 = _is_version_1(path)
+    meta_path = path / META_FILE if version_1 else path / "meta" / META_FILE
     try:
         meta = json.loads(meta_path.read_text())
     except (OSError, ValueError) as err:
@@ -268,7 +271,7 @@ def read_meta(path: str | Path) -> dict:
     for field, kind in (("config", dict), ("leaves", list), ("sha256", str), ("update", int)):
         if not isinstance(meta.get(field), kind):
             raise CheckpointError(f"checkpoint {path}: meta.json has no valid {field!r}")
-    if meta.get("version") != FORMAT_VERSION:
+    if meta.get("version") != (1 if version_1 else FORMAT_VERSION):
         raise CheckpointError(
             f"checkpoint {path}: format version {meta.get('version')!r}, this code reads "
             f"{FORMAT_VERSION} (written by commit {meta.get('git_commit')}, now {git_commit()})"
@@ -306,14 +309,19 @@ def restore(path: str | Path, template: Any, config: config_lib.TrainConfig) -> 
         )
     # host (numpy) targets: restored on this process alone, whatever devices the run spans
     abstract = _as_tree([np.zeros(tuple(t["shape"]), np.dtype(t["dtype"])) for t in table])
-    manager = _manager(path.parent)
     try:
-        args = ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
-        restored = manager.restore(int(meta["update"]), args=args)["state"]
+        if _is_version_1(path):  # state/ is a StandardCheckpointHandler folder of its own
+            with ocp.StandardCheckpointer(multiprocessing_options=_alone()) as reader:
+                restored = reader.restore(path / "state", abstract)
+        else:
+            manager = _manager(path.parent)
+            try:
+                args = ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
+                restored = manager.restore(int(meta["update"]), args=args)["state"]
+            finally:
+                manager.close()
     except Exception as err:  # orbax/tensorstore raise many types for damaged files
         raise CheckpointError(f"checkpoint {path}: state unreadable ({err})") from err
-    finally:
-        manager.close()
     leaves = [np.asarray(restored[f"leaf_{i:05d}"]) for i in range(len(table))]
     if _digest(leaves) != meta.get("sha256"):
         raise CheckpointError(f"checkpoint {path}: state does not match its SHA-256 (corrupt)")
