@@ -3,6 +3,7 @@
 import hashlib
 import json
 import signal
+import subprocess
 import sys
 from pathlib import Path
 
@@ -316,3 +317,20 @@ def test_no_best_feasible_copilot_when_the_constraint_is_never_met(tmp_path, mon
     assert code == 0 and (tmp_path / "r" / "copilot.npz").is_file()
     assert not (tmp_path / "r" / run_folder.BEST_COPILOT_FILE).exists()
     assert not (tmp_path / "r" / run_folder.BEST_FEASIBLE_FILE).exists()
+
+
+def test_the_training_commands_import_without_tensorboardx():
+    """The GPU hosts' images lack tensorboardX and their runs set log.tensorboard=false
+    (benchmarks/device/): the drivers must import it only when a run asks for events."""
+    code = (
+        "import builtins\n"
+        "real = builtins.__import__\n"
+        "def guard(name, *a, **k):\n"
+        "    if name.split('.')[0] == 'tensorboardX':\n"
+        "        raise ImportError('tensorboardX blocked')\n"
+        "    return real(name, *a, **k)\n"
+        "builtins.__import__ = guard\n"
+        "import rsajax.train, rsajax.sweep, rsajax.training.driver\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr

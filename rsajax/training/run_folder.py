@@ -20,7 +20,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-from tensorboardX import SummaryWriter
 
 from rsajax import config as config_lib
 from rsajax.io import checkpoints as ckpt
@@ -195,6 +194,10 @@ class Member:
 
     def open_writer(self) -> None:
         if self.config.log.tensorboard:
+            # optional: the GPU hosts' images lack tensorboardX, and runs there set
+            # log.tensorboard=false rather than carry its wheel (benchmarks/device/)
+            from tensorboardX import SummaryWriter
+
             self.writer = SummaryWriter(str(self.folder / TB_DIR))
 
     def close(self) -> None:
