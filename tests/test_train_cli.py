@@ -319,18 +319,19 @@ def test_no_best_feasible_copilot_when_the_constraint_is_never_met(tmp_path, mon
     assert not (tmp_path / "r" / run_folder.BEST_FEASIBLE_FILE).exists()
 
 
-def test_the_training_commands_import_without_tensorboardx():
-    """The GPU hosts' images lack tensorboardX and their runs set log.tensorboard=false
-    (benchmarks/device/): the drivers must import it only when a run asks for events."""
+def test_the_lunar_commands_import_without_tensorboardx_brax_or_mujoco():
+    """The GPU hosts' images lack tensorboardX, Brax and MuJoCo, and lunar-only calls
+    carry none of their wheels (runs there set log.tensorboard=false; benchmarks/device/):
+    the drivers and evaluation must import them only when a run needs them."""
     code = (
         "import builtins\n"
         "real = builtins.__import__\n"
         "def guard(name, *a, **k):\n"
-        "    if name.split('.')[0] == 'tensorboardX':\n"
-        "        raise ImportError('tensorboardX blocked')\n"
+        "    if name.split('.')[0] in ('tensorboardX', 'brax', 'mujoco'):\n"
+        "        raise ImportError(name + ' blocked')\n"
         "    return real(name, *a, **k)\n"
         "builtins.__import__ = guard\n"
-        "import rsajax.train, rsajax.sweep, rsajax.training.driver\n"
+        "import rsajax.train, rsajax.sweep, rsajax.evaluate, rsajax.training.driver\n"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
