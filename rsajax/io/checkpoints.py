@@ -310,7 +310,7 @@ def restore(path: str | Path, template: Any, config: config_lib.TrainConfig) -> 
     # host (numpy) targets: restored on this process alone, whatever devices the run spans
     abstract = _as_tree([np.zeros(tuple(t["shape"]), np.dtype(t["dtype"])) for t in table])
     try:
-        if _is_version_1(path):  # state/ is a StandardCheckpointHandler folder of its own
+        if meta["version"] == 1:  # state/ is a StandardCheckpointHandler folder of its own
             with ocp.StandardCheckpointer(multiprocessing_options=_alone()) as reader:
                 restored = reader.restore(path / "state", abstract)
         else:
