@@ -153,6 +153,10 @@ class LunarParams:
     # host to read its predicate, so grouping passes trades idle passes for fewer waits
     position_unroll: int = struct.field(pytree_node=False, default=1)
     block_motor: bool = struct.field(pytree_node=False, default=False)
+    # the velocity sweeps in closed form where no clamp changes branch (the same sweeps
+    # up to float rounding; envs where a clamp changes are swept one sweep at a time):
+    # see lunar_physics._affine_sweeps and docs/lunar.md
+    affine_sweeps: bool = struct.field(pytree_node=False, default=True)
 
 
 _STATIC_INT_FIELDS = (
@@ -198,7 +202,9 @@ def validate_params(params: LunarParams) -> LunarParams:
             if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 0:
                 raise ValueError(f"LunarParams.{field} must be a non-negative int, got {value!r}")
             continue
-        if field in ("hull_vertices", "hull_local_center", "unroll_loops", "block_motor"):
+        if field in (
+            "hull_vertices", "hull_local_center", "unroll_loops", "block_motor", "affine_sweeps"
+        ):  # fmt: skip
             continue
         try:
             arr = np.asarray(value, dtype=np.float64)

@@ -88,7 +88,8 @@ class SolverMemory:
     contact_id [2, 2, 2] int32 feature keys, normal_impulse / tangent_impulse [2, 2, 2],
     leg_touching [2, 10] bool (leg x segment manifold had points), leg_contact [2] bool
     (the listener's ground_contact flags), hull_touching [] bool, sleep_time [3],
-    awake [] bool.
+    awake [] bool, closed_form [] bool (the last step's velocity sweeps came from
+    `_affine_sweeps`; a diagnostic: nothing reads it back).
     """
 
     joint_impulse: jax.Array
@@ -103,6 +104,7 @@ class SolverMemory:
     hull_touching: jax.Array
     sleep_time: jax.Array
     awake: jax.Array
+    closed_form: jax.Array
 
 
 def initial_memory() -> SolverMemory:
@@ -120,6 +122,7 @@ def initial_memory() -> SolverMemory:
         hull_touching=jnp.zeros((), bool),
         sleep_time=jnp.zeros((3,), F32),
         awake=jnp.ones((), bool),
+        closed_form=jnp.zeros((), bool),
     )
 
 
@@ -592,22 +595,31 @@ def _inline(fn, *args):
 
 
 def _s_joint_velocity(
-    va, wa, vb, wb, impulse, motor, c, ma, ia, mb, ib, max_motor, *, block, segment=_inline
-):
+    va, wa, vb, wb, impulse, motor, c, ma, ia, mb, ib, max_motor, *, block, segment=_inline,
+    codes=False,
+):  # fmt: skip
     """One revolute joint on scalars: motor, then limit (3x3 with the point) or point.
 
     va, vb (x, y); wa, wb []; impulse (x, y, z) (point x, y and limit); motor [].
     `segment(fn, *args)` runs each stage (`_segment` on CPU: its results are formed once,
-    not recomputed inside each consumer's fusion). Returns the same quantities updated."""
+    not recomputed inside each consumer's fusion). Returns the same quantities updated,
+    and with codes=True also the branch each clamp took (int32 [2]: motor, limit)."""
     if block:
-        va, wa, vb, wb, impulse, motor = segment(
+        va, wa, vb, wb, impulse, motor, motor_code = segment(
             _s_joint_block_motor, va, wa, vb, wb, impulse, motor, c, ma, ia, mb, ib, max_motor
         )
     else:
-        wa, wb, motor = segment(_s_joint_motor, wa, wb, motor, c, ia, ib, max_motor)
-    d = segment(_s_joint_point_limit, va, wa, vb, wb, impulse[2], c)
+        wa, wb, motor, motor_code = segment(_s_joint_motor, wa, wb, motor, c, ia, ib, max_motor)
+    d, limit_code = segment(_s_joint_point_limit, va, wa, vb, wb, impulse[2], c)
     va, wa, vb, wb, impulse = segment(_s_joint_apply, va, wa, vb, wb, impulse, d, c, ma, ia, mb, ib)
+    if codes:
+        return va, wa, vb, wb, impulse, motor, (motor_code, limit_code)
     return va, wa, vb, wb, impulse, motor
+
+
+def _clip_code(raw, bound):
+    """Which side of [-bound, bound] jnp.clip(raw, -bound, bound) took: -1, 0 (inside), 1."""
+    return jnp.where(raw > bound, 1, jnp.where(raw < -bound, -1, 0)).astype(jnp.int32)
 
 
 def _s_joint_block_motor(va, wa, vb, wb, impulse, motor, c, ma, ia, mb, ib, max_motor):
@@ -628,20 +640,22 @@ def _s_joint_block_motor(va, wa, vb, wb, impulse, motor, c, ma, ia, mb, ib, max_
     wa = wa - ia * (_s_cross(ra, pxy) + dz)
     vb = _s_axpy(vb, mb, pxy)
     wb = wb + ib * (_s_cross(rb, pxy) + dz)
-    return va, wa, vb, wb, impulse, new
+    code = jnp.where(free, 0, jnp.where(motor - z > 0.0, 1, -1)).astype(jnp.int32)
+    return va, wa, vb, wb, impulse, new, code
 
 
 def _s_joint_motor(wa, wb, motor, c, ia, ib, max_motor):
     # b2RevoluteJoint's motor: angular only, torque budget dt * maxMotorTorque
     cdot = wb - wa - c["speed"]
-    new = jnp.clip(motor - c["motor_mass"] * cdot, -max_motor, max_motor)
+    raw = motor - c["motor_mass"] * cdot
+    new = jnp.clip(raw, -max_motor, max_motor)
     imp = new - motor
-    return wa - ia * imp, wb + ib * imp, new
+    return wa - ia * imp, wb + ib * imp, new, _clip_code(raw, max_motor)
 
 
 def _s_joint_point_limit(va, wa, vb, wb, iz, c):
-    """The impulse change (x, y, z) of the point and limit constraint; iz the limit's
-    accumulated impulse."""
+    """The impulse change (x, y, z) of the point and limit constraint, iz the limit's
+    accumulated impulse; and whether the limit's impulse was clamped (int32 0/1)."""
     ra, rb, k = c["ra"], c["rb"], c["k"]
     cdot1 = _s_relative_velocity(va, wa, ra, vb, wb, rb)
     cdot2 = wb - wa
@@ -656,7 +670,8 @@ def _s_joint_point_limit(va, wa, vb, wb, iz, c):
     lim = _s_where(clamp, (reduced[0], reduced[1], -iz), full)
     pt = _s_solve22(k[0], k[1], k[3], (-cdot1[0], -cdot1[1]), c["k_det22"])
     zero = jnp.zeros_like(pt[0])
-    return _s_where(state != LIMIT_INACTIVE, lim, (pt[0], pt[1], zero))
+    active = state != LIMIT_INACTIVE
+    return _s_where(active, lim, (pt[0], pt[1], zero)), (active & clamp).astype(jnp.int32)
 
 
 def _s_joint_apply(va, wa, vb, wb, impulse, d, c, ma, ia, mb, ib):
@@ -690,18 +705,23 @@ def _contact_consts(cc, leg, slot):
     )
 
 
-def _s_contact_velocity(v, w, c, ni, ti, mb, ib, friction):
+def _s_contact_velocity(v, w, c, ni, ti, mb, ib, friction, codes=False):
     """One sequential-impulse pass over one manifold against the static ground.
 
-    v (x, y), w []; c: `_contact_consts`; ni, ti (pt0, pt1). Returns v, w, ni, ti."""
+    v (x, y), w []; c: `_contact_consts`; ni, ti (pt0, pt1). Returns v, w, ni, ti, and
+    with codes=True also the branches its clamps took: (normal code, block-solver case)
+    int32 [2] and the friction clamps' sides int32 [2] (0 for an inactive point)."""
     n, t, rb, count = c["normal"], c["tangent"], c["rb"], c["count"]
     # friction first
     new_ti = []
+    friction_codes = []
     for j in range(2):
         active = j < count
         vt = _s_dot(_s_velocity_at(v, w, rb[j]), t)
         max_f = friction * ni[j]
-        new = jnp.clip(ti[j] - c["tangent_mass"][j] * vt, -max_f, max_f)
+        raw = ti[j] - c["tangent_mass"][j] * vt
+        new = jnp.clip(raw, -max_f, max_f)
+        friction_codes.append(jnp.where(active, _clip_code(raw, max_f), 0))
         lam = jnp.where(active, new - ti[j], 0.0)
         p = (lam * t[0], lam * t[1])
         v = _s_axpy(v, mb, p)
@@ -742,7 +762,12 @@ def _s_contact_velocity(v, w, c, ni, ti, mb, ib, friction):
     w = jnp.where(block, w2, w1)
     n0 = jnp.where(block, jnp.where(blk, sol0, a0), jnp.where(single, new0, a0))
     n1 = jnp.where(block, jnp.where(blk, sol1, a1), a1)
-    return v, w, (n0, n1), tuple(new_ti)
+    if not codes:
+        return v, w, (n0, n1), tuple(new_ti)
+    normal_code = (single & (ni[0] - c["normal_mass"][0] * vn < 0.0)).astype(jnp.int32)
+    case = jnp.where(case1, 1, jnp.where(case2, 2, jnp.where(case3, 3, jnp.where(case4, 4, 5))))
+    block_code = jnp.where(block, case, 0).astype(jnp.int32)
+    return v, w, (n0, n1), tuple(new_ti), (normal_code, block_code), tuple(friction_codes)
 
 
 def _segment(i, fn, *args):
@@ -774,72 +799,303 @@ def _pairs(a):
     )
 
 
-def _velocity_sweeps(vel, w, impulse, motor_impulse, jc, max_motor, n_joint_only, contacts, unroll):
+def _sweep_functions(jc, max_motor, block, cc, friction):
+    """One sweep of the two joints, and one of joints then contacts, on a flat carry.
+
+    The carry is (bodies, impulses): bodies the 9 velocity scalars ((vx, vy), w) of
+    hull, leg 0, leg 1; impulses the joints' (x, y, z) and motor impulses and, for the
+    full sweep, the contacts' normal and tangent impulses [leg][slot] (pt0, pt1).
+    Each function is sweep(i, carry, codes=False) -> carry, or (carry, codes) with
+    codes=True: the branch every clamp took, as int32 scalars in a flat tuple, and the
+    friction clamps' sides apart (see `_affine_sweeps`)."""
+    ma, ia, mb, ib = jc["ma"], jc["ia"], jc["mb"], jc["ib"]
+    joints = [_joint_consts(jc, j) for j in range(2)]
+    mans = (
+        None
+        if cc is None
+        else [[_contact_consts(cc, leg, slot) for slot in range(N_SLOTS)] for leg in range(2)]
+    )
+
+    def joint_sweep(i, carry, codes=False):
+        (va, wa, vb0, wb0, vb1, wb1), (jimp, motor) = carry
+        legs_v, legs_w = [vb0, vb1], [wb0, wb1]
+        jimp, motor = list(jimp), list(motor)
+        found = []
+        for j in (1, 0):  # Box2D's island order: the joint of leg 1 first
+            out = _s_joint_velocity(
+                va, wa, legs_v[j], legs_w[j], jimp[j], motor[j], joints[j],
+                ma, ia, mb, ib, max_motor, block=block, segment=functools.partial(_segment, i),
+                codes=codes,
+            )  # fmt: skip
+            va, wa, legs_v[j], legs_w[j], jimp[j], motor[j] = out[:6]
+            if codes:
+                found.extend(out[6])
+        bodies = (va, wa, legs_v[0], legs_w[0], legs_v[1], legs_w[1])
+        carry = (bodies, (tuple(jimp), tuple(motor)))
+        return (carry, (tuple(found), ())) if codes else carry
+
+    def full_sweep(i, carry, codes=False):
+        bodies, (jimp, motor, ni, ti) = carry
+        out = joint_sweep(i, (bodies, (jimp, motor)), codes)
+        (bodies, (jimp, motor)), (found, friction_found) = out if codes else (out, ((), ()))
+        bodies = list(bodies)
+        ni, ti = [list(x) for x in ni], [list(x) for x in ti]
+        found, friction_found = list(found), list(friction_found)
+        for leg in range(2):
+            v, wl = bodies[2 + 2 * leg], bodies[3 + 2 * leg]
+            for slot in range(N_SLOTS):
+                res = _segment(
+                    i, functools.partial(_s_contact_velocity, codes=codes),
+                    v, wl, mans[leg][slot], ni[leg][slot], ti[leg][slot], mb, ib, friction,
+                )  # fmt: skip
+                v, wl, ni[leg][slot], ti[leg][slot] = res[:4]
+                if codes:
+                    found.extend(res[4])
+                    friction_found.extend(res[5])
+            bodies[2 + 2 * leg], bodies[3 + 2 * leg] = v, wl
+        ni = tuple(tuple(x) for x in ni)
+        ti = tuple(tuple(x) for x in ti)
+        carry = (tuple(bodies), (jimp, motor, ni, ti))
+        return (carry, (tuple(found), tuple(friction_found))) if codes else carry
+
+    return joint_sweep, full_sweep
+
+
+def _velocity_sweeps(
+    vel, w, impulse, motor_impulse, jc, max_motor, n_joint_only, contacts, unroll, affine=False
+):
     """Box2D's velocity iterations: `n_joint_only` sweeps of the two joints, then (if
     `contacts` = (cc, ni, ti, friction, n_full)) `n_full` sweeps of joints then contacts.
 
     vel [3, 2], w [3], impulse [2, 3], motor_impulse [2]; cc per (leg, slot), ni/ti
-    [2, 2, 2]. Returns vel, w, impulse, motor_impulse, ni, ti (ni/ti None without
-    contacts)."""
-    ma, ia, mb, ib = jc["ma"], jc["ia"], jc["mb"], jc["ib"]
+    [2, 2, 2]. With `affine`, each run of sweeps goes through `_affine_sweeps` where its
+    clamps hold (the same sweeps in closed form), and the sequential sweeps otherwise.
+    Returns (vel, w, impulse, motor_impulse, ni, ti), closed_form []: ni/ti None
+    without contacts, closed_form whether the closed form was used."""
     block = bool(jc["block_motor"])
-    joints = [_joint_consts(jc, j) for j in range(2)]
+    arrays = {k: v for k, v in jc.items() if k != "block_motor"}
+    if contacts is None:
+        cc, ni, ti, friction, n_full = None, None, None, None, 0
+    else:
+        cc, ni, ti, friction, n_full = contacts
+    static = (block, int(n_joint_only), int(n_full), cc is None, unroll)
+    args = (vel, w, impulse, motor_impulse, arrays, max_motor, cc, ni, ti, friction)
+    if affine and max(n_joint_only, n_full) >= AFFINE_MIN_SWEEPS:
+        return _affine_solver(static)(*args)
+    return _sequential_sweeps(static, *args), jnp.zeros((), bool)
+
+
+def _carry_in(vel, w, impulse, motor_impulse):
     bodies = (
         (vel[0, 0], vel[0, 1]), w[0],
         (vel[1, 0], vel[1, 1]), w[1],
         (vel[2, 0], vel[2, 1]), w[2],
     )  # fmt: skip
     jimp = tuple((impulse[j, 0], impulse[j, 1], impulse[j, 2]) for j in range(2))
-    motor = (motor_impulse[0], motor_impulse[1])
+    return bodies, jimp, (motor_impulse[0], motor_impulse[1])
 
-    def joint_sweep(i, bodies, jimp, motor):
-        va, wa, vb0, wb0, vb1, wb1 = bodies
-        legs_v, legs_w = [vb0, vb1], [wb0, wb1]
-        jimp, motor = list(jimp), list(motor)
-        for j in (1, 0):  # Box2D's island order: the joint of leg 1 first
-            va, wa, legs_v[j], legs_w[j], jimp[j], motor[j] = _s_joint_velocity(
-                va, wa, legs_v[j], legs_w[j], jimp[j], motor[j], joints[j],
-                ma, ia, mb, ib, max_motor, block=block, segment=functools.partial(_segment, i),
-            )  # fmt: skip
-        return (va, wa, legs_v[0], legs_w[0], legs_v[1], legs_w[1]), tuple(jimp), tuple(motor)
 
-    def joints_only(i, carry):
-        return joint_sweep(i, *carry)
-
-    carry = _loop(n_joint_only, joints_only, (bodies, jimp, motor), unroll)
-    ni = ti = None
-    if contacts is not None:
-        cc, ni_arr, ti_arr, friction, n_full = contacts
-        mans = [[_contact_consts(cc, leg, slot) for slot in range(N_SLOTS)] for leg in range(2)]
-        ni0 = _pairs(ni_arr)
-        ti0 = _pairs(ti_arr)
-
-        def full_sweep(i, carry):
-            (bodies, jimp, motor), ni, ti = carry
-            bodies, jimp, motor = joint_sweep(i, bodies, jimp, motor)
-            bodies = list(bodies)
-            ni, ti = [list(x) for x in ni], [list(x) for x in ti]
-            for leg in range(2):
-                v, wl = bodies[2 + 2 * leg], bodies[3 + 2 * leg]
-                for slot in range(N_SLOTS):
-                    v, wl, ni[leg][slot], ti[leg][slot] = _segment(
-                        i, _s_contact_velocity,
-                        v, wl, mans[leg][slot], ni[leg][slot], ti[leg][slot], mb, ib, friction,
-                    )  # fmt: skip
-                bodies[2 + 2 * leg], bodies[3 + 2 * leg] = v, wl
-            ni = tuple(tuple(x) for x in ni)
-            ti = tuple(tuple(x) for x in ti)
-            return (tuple(bodies), jimp, motor), ni, ti
-
-        carry, ni, ti = _loop(n_full, full_sweep, (carry, ni0, ti0), unroll)
-        ni = jnp.asarray([[list(p) for p in leg] for leg in ni], F32)
-        ti = jnp.asarray([[list(p) for p in leg] for leg in ti], F32)
-    (va, wa, vb0, wb0, vb1, wb1), jimp, motor = carry
+def _carry_out(bodies, jimp, motor, ni, ti):
+    va, wa, vb0, wb0, vb1, wb1 = bodies
     vel = jnp.asarray([list(va), list(vb0), list(vb1)], F32)
     w = jnp.stack([wa, wb0, wb1])
     impulse = jnp.asarray([list(x) for x in jimp], F32)
     motor_impulse = jnp.stack(list(motor))
+    if ni is not None:
+        ni = jnp.asarray([[list(p) for p in leg] for leg in ni], F32)
+        ti = jnp.asarray([[list(p) for p in leg] for leg in ti], F32)
     return vel, w, impulse, motor_impulse, ni, ti
+
+
+def _sequential_sweeps(static, vel, w, impulse, motor_impulse, jc, max_motor, cc, ni, ti, friction):
+    """The sweeps one after another, as Box2D runs them (see `_velocity_sweeps`)."""
+    block, n_joint_only, n_full, no_contacts, unroll = static
+    joint_sweep, full_sweep = _sweep_functions(jc, max_motor, block, cc, friction)
+    bodies, jimp, motor = _carry_in(vel, w, impulse, motor_impulse)
+    bodies, (jimp, motor) = _loop(n_joint_only, joint_sweep, (bodies, (jimp, motor)), unroll)
+    if no_contacts:
+        return _carry_out(bodies, jimp, motor, None, None)
+    carry = (bodies, (jimp, motor, _pairs(ni), _pairs(ti)))
+    bodies, (jimp, motor, ni, ti) = _loop(n_full, full_sweep, carry, unroll)
+    return _carry_out(bodies, jimp, motor, ni, ti)
+
+
+# ------------------------------------------------------- the sweeps in closed form
+#
+# While no clamp changes branch, a sweep is an affine map of the nine body velocities:
+# every constraint adds an impulse that is linear in the velocities it sees (the
+# clamped ones add nothing once their accumulated impulse sits on its bound), and
+# the accumulated impulses grow by amounts linear in the velocities. So after two
+# sequential sweeps (the second with the same branches as the third, so that every
+# clamped impulse is on its bound), the remaining m sweeps are u_m = A^m u and
+# p_m = p + C (A^0 + ... + A^(m-1)) u, with u = (v, 1) and A the sweep's 10 x 10
+# augmented matrix (its linearisation: exact, the map being affine), formed by
+# repeated squaring in about 2 log2(m) products instead of m dependent sweeps. The
+# branches are checked by sweeping again from the states after 2^k-ish sweeps (every
+# intermediate power is at hand) and after the last; an env whose branches changed,
+# or whose friction is at its bound (the tangent impulse then follows the previous
+# sweep's normal impulse: not a function of the velocities alone), is swept again
+# sequentially. Under vmap the batch rule gathers those envs into fixed-size chunks
+# so only they pay for the sequential sweeps.
+
+AFFINE_MIN_SWEEPS = 8
+_N_VEL = 9
+
+
+def _flat(tree):
+    return jnp.stack([jnp.asarray(x, F32) for x in jax.tree.leaves(tree)])
+
+
+def _unflat(vector, like):
+    leaves, treedef = jax.tree.flatten(like)
+    return jax.tree.unflatten(treedef, [vector[i] for i in range(len(leaves))])
+
+
+def _affine_sweeps(sweep, carry, n):
+    """n sweeps of `sweep` from `carry` in closed form where its clamps hold.
+
+    sweep: one of `_sweep_functions`' functions; carry (bodies, impulses). Returns
+    (carry after n sweeps, ok []): ok False where some clamp changed branch or a
+    friction clamp is active, and the result must come from the sequential sweeps."""
+    # Outside a loop the sweeps' `_segment` predicates would be constants, and XLA
+    # inlines a conditional with a constant predicate: the fusion barriers would go and
+    # the fused sweeps recompute their chains (measured: 26 ms against 0.2 ms for two
+    # sweeps at 256 envs). An index XLA cannot fold keeps them.
+    index = [jax.lax.optimization_barrier(jnp.asarray(k, jnp.int32)) for k in range(4)]
+    x1 = sweep(index[0], carry)
+    x2, (codes_2, _) = sweep(index[1], x1, codes=True)
+    bodies2, imp2 = x2
+    v2, p2 = _flat(bodies2), _flat(imp2)
+
+    def one(v):
+        (bodies, imp), found = sweep(index[2], (_unflat(v, bodies2), imp2), codes=True)
+        return (_flat(bodies), _flat(imp) - p2), found
+
+    (v3, dp3), linear, (codes_3, friction_3) = jax.linearize(one, v2, has_aux=True)
+    cols_v, cols_p = jax.vmap(linear)(jnp.eye(_N_VEL, dtype=F32))  # [9 in, 9 out], [9, P]
+    a = cols_v.T
+    c = cols_p.T
+    b = v3 - a @ v2
+    e = dp3 - c @ v2
+    a_hat = jnp.zeros((_N_VEL + 1, _N_VEL + 1), F32)
+    a_hat = a_hat.at[:_N_VEL, :_N_VEL].set(a).at[:_N_VEL, _N_VEL].set(b).at[_N_VEL, _N_VEL].set(1.0)
+    c_hat = jnp.concatenate([c, e[:, None]], axis=1)  # [P, 10]
+    u2 = jnp.concatenate([v2, jnp.ones((1,), F32)])
+
+    # m = n - 2 sweeps by binary powers: (power, sum of lower powers) for a = 1, then
+    # a -> 2a (and 2a + 1) along m's bits; each intermediate a is a checkpoint.
+    m = n - 2
+    power, total = a_hat, jnp.eye(_N_VEL + 1, dtype=F32)
+    checkpoints = []
+    for bit in bin(m)[3:]:
+        total = total + power @ total
+        power = power @ power
+        if bit == "1":
+            total = total + power
+            power = a_hat @ power
+        checkpoints.append((power @ u2, total @ u2))
+    u = jnp.stack([cp[0] for cp in checkpoints])  # [K, 10]
+    s = jnp.stack([cp[1] for cp in checkpoints])
+    vs = u[:, :_N_VEL]
+    ps = p2[None, :] + s @ c_hat.T  # [K, P]
+
+    def recheck(v, p):
+        _, (found, friction_found) = sweep(
+            index[3], (_unflat(v, bodies2), _unflat(p, imp2)), codes=True
+        )
+        return jnp.stack(found), jnp.stack(friction_found) if friction_found else jnp.zeros(0)
+
+    found_k, _ = jax.vmap(recheck)(vs, ps)
+    held = jnp.stack(codes_3)
+    ok = jnp.all(jnp.stack(codes_2) == held) & jnp.all(found_k == held[None, :])
+    if friction_3:
+        ok = ok & jnp.all(jnp.stack(friction_3) == 0)
+    ok = ok & jnp.all(jnp.isfinite(vs[-1])) & jnp.all(jnp.isfinite(ps[-1]))
+    return (_unflat(vs[-1], bodies2), _unflat(ps[-1], imp2)), ok
+
+
+def _affine_velocity_sweeps(
+    static, vel, w, impulse, motor_impulse, jc, max_motor, cc, ni, ti, friction
+):
+    """`_sequential_sweeps`' result from `_affine_sweeps` (per phase), and whether it
+    holds for this env."""
+    block, n_joint_only, n_full, no_contacts, unroll = static
+    joint_sweep, full_sweep = _sweep_functions(jc, max_motor, block, cc, friction)
+    bodies, jimp, motor = _carry_in(vel, w, impulse, motor_impulse)
+    ok = jnp.ones((), bool)
+
+    def phase(sweep, carry, n):
+        if n >= AFFINE_MIN_SWEEPS:
+            return _affine_sweeps(sweep, carry, n)
+        return _loop(n, sweep, carry, unroll), jnp.ones((), bool)
+
+    (bodies, (jimp, motor)), ok_j = phase(joint_sweep, (bodies, (jimp, motor)), n_joint_only)
+    ok = ok & ok_j
+    if no_contacts:
+        return _carry_out(bodies, jimp, motor, None, None), ok
+    carry = (bodies, (jimp, motor, _pairs(ni), _pairs(ti)))
+    (bodies, (jimp, motor, ni, ti)), ok_f = phase(full_sweep, carry, n_full)
+    return _carry_out(bodies, jimp, motor, ni, ti), ok & ok_f
+
+
+@functools.lru_cache(maxsize=None)
+def _affine_solver(static):
+    """The velocity sweeps as one function with its own batching rule.
+
+    For one env: the closed form where it holds, else the sequential sweeps (a
+    conditional). For a batch (vmap): the closed form for every env, then the envs
+    where it does not hold gathered, `chunk` at a time, and swept sequentially, so a
+    batch pays for the sequential sweeps only in proportion to those envs."""
+    from jax.custom_batching import custom_vmap
+
+    def fast(*args):
+        return _affine_velocity_sweeps(static, *args)
+
+    def slow(*args):
+        return _sequential_sweeps(static, *args)
+
+    @custom_vmap
+    def solve(*args):
+        out, ok = fast(*args)
+        return jax.lax.cond(ok, lambda: out, lambda: slow(*args)), ok
+
+    @solve.def_vmap
+    def _rule(axis_size, in_batched, *args):
+        args = jax.tree.map(
+            lambda x, batched: x if batched else jnp.broadcast_to(x, (axis_size, *jnp.shape(x))),
+            args,
+            tuple(in_batched),
+        )
+        out, ok = jax.vmap(fast)(*args)
+        chunk = min(axis_size, max(64, axis_size // 8))
+        order = jnp.argsort(ok, stable=True)  # the envs to sweep again first
+        n_bad = jnp.sum(~ok)
+
+        def cond_fn(state):
+            return state[0] * chunk < n_bad
+
+        def body_fn(state):
+            k, out = state
+            # the last chunk may start earlier (dynamic_slice keeps inside the batch);
+            # sweeping an env twice from the same inputs gives the same result
+            first = jnp.minimum(k * chunk, axis_size - chunk)
+            idx = jax.lax.dynamic_slice_in_dim(order, first, chunk)
+            take = (first + jnp.arange(chunk)) < n_bad
+            redo = jax.vmap(slow)(*jax.tree.map(lambda x: x[idx], args))
+            merged = jax.tree.map(
+                lambda new, old: jnp.where(
+                    take.reshape((-1,) + (1,) * (new.ndim - 1)), new, old[idx]
+                ),
+                redo,
+                out,
+            )
+            out = jax.tree.map(lambda o, m: o.at[idx].set(m), out, merged)
+            return k + 1, out
+
+        _, out = jax.lax.while_loop(cond_fn, body_fn, (jnp.zeros((), jnp.int32), out))
+        return (out, ok), jax.tree.map(lambda _: True, (out, ok))
+
+    return solve
 
 
 # Position iterations on scalars, for the same reason as the velocity sweeps.
@@ -1052,9 +1308,10 @@ def _step_in_air(bodies, mem, params, vel_iters, pos_iters, unroll):
     ma, ia, mb, ib = inv_m[0], inv_i[0], inv_m[1], inv_i[1]
     max_motor = dt * jnp.asarray(params.motor_torque, F32)
 
-    vel, w, impulse, motor_impulse, _, _ = _velocity_sweeps(
-        vel, w, impulse, motor_impulse, jc, max_motor, vel_iters, None, unroll
-    )
+    (vel, w, impulse, motor_impulse, _, _), closed_form = _velocity_sweeps(
+        vel, w, impulse, motor_impulse, jc, max_motor, vel_iters, None, unroll,
+        params.affine_sweeps,
+    )  # fmt: skip
     vel, w, com, ang = _integrate(bodies, vel, w, dt)
 
     jp = _joint_position_consts(params, new_state, motor_mass)
@@ -1068,6 +1325,7 @@ def _step_in_air(bodies, mem, params, vel_iters, pos_iters, unroll):
         limit_state=new_state,
         sleep_time=sleep_time,
         awake=~asleep,
+        closed_form=closed_form,
     )
     return Bodies(com=com, angle=ang, vel=vel, angvel=w), new_mem
 
@@ -1204,9 +1462,9 @@ def step(
     # smaller: in free flight this is exactly Box2D's scheme, on the ground the joints
     # start the contact sweeps close to their solution.
     contact_iters = min(params.contact_iterations, vel_iters)
-    vel, w, impulse, motor_impulse, ni, ti = _velocity_sweeps(
+    (vel, w, impulse, motor_impulse, ni, ti), closed_form = _velocity_sweeps(
         vel, w, impulse, motor_impulse, jc, max_motor, vel_iters - contact_iters,
-        (cc, ni, ti, friction, contact_iters), unroll,
+        (cc, ni, ti, friction, contact_iters), unroll, params.affine_sweeps,
     )  # fmt: skip
 
     # 4. integrate positions with Box2D's per-step caps
@@ -1251,6 +1509,7 @@ def step(
         hull_touching=mem.hull_touching | hull_touch | hull_deep,
         sleep_time=sleep_time,
         awake=~falls_asleep,
+        closed_form=closed_form,
     )
     return new_bodies, new_mem
 
