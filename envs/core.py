@@ -191,19 +191,76 @@ def _step_batch(world: World, state: State, action: jax.Array, params: Any):
     return stepped, keys[:, 0], keys[:, 1], stepped.done > 0.5
 
 
+def default_reset_chunk(n_envs: int) -> int:
+    """The `reset_chunk` `batched_autoreset_step` uses unless told: on a CPU a sixteenth
+    of the batch (at least 16), so a step pays for the resets of the envs that finished,
+    not for the whole batch's; on an accelerator the whole batch (0), where a wider
+    vmap costs little and every trip of a loop waits for the host."""
+    if jax.default_backend() != "cpu":
+        return 0
+    return max(16, n_envs // 16)
+
+
+def reset_finished(
+    world: World, params: Any, reset_key: jax.Array, done: jax.Array, chunk: int
+) -> State:
+    """Fresh states for the finished envs only, `chunk` envs per reset call.
+
+    reset_key [n, 2], done [n] bool. Returns a batch of states [n, ...] whose row i is
+    `world.reset(reset_key[i], params)` wherever done[i] (the same bits as resetting
+    the whole batch); the other rows are unspecified (callers pick by `done`). The
+    finished envs are gathered in env order and reset `chunk` at a time in a while
+    loop, so a step where few envs finished pays for one call of `chunk` resets."""
+    n = done.shape[0]
+    chunk = max(1, min(int(chunk), n))
+    reset_batch = jax.vmap(world.reset, in_axes=(0, None))
+    shapes = jax.eval_shape(reset_batch, reset_key[:chunk], params)
+    fresh = jax.tree.map(lambda x: jnp.zeros((n, *x.shape[1:]), x.dtype), shapes)
+    order = jnp.argsort(~done, stable=True)  # finished envs first
+    n_done = jnp.sum(done.astype(jnp.int32))
+
+    def more(carry):
+        return carry[0] * chunk < n_done
+
+    def reset_next_chunk(carry):
+        k, fresh = carry
+        # the last chunk may start earlier so it stays inside the batch: it then resets
+        # some envs again (the same bits) and some unfinished ones (never picked)
+        first = jnp.minimum(k * chunk, n - chunk)
+        rows = jax.lax.dynamic_slice_in_dim(order, first, chunk)
+        new = reset_batch(reset_key[rows], params)
+        fresh = jax.tree.map(lambda f, x: f.at[rows].set(x), fresh, new)
+        return k + 1, fresh
+
+    _, fresh = jax.lax.while_loop(more, reset_next_chunk, (jnp.zeros((), jnp.int32), fresh))
+    return fresh
+
+
 def batched_autoreset_step(
-    world: World, state: State, action: jax.Array, params: Any, axis_name: str | None = None
+    world: World,
+    state: State,
+    action: jax.Array,
+    params: Any,
+    axis_name: str | None = None,
+    reset_chunk: int | None = None,
 ) -> State:
     """`autoreset_step` for a batch of envs, bit-identical to `jax.vmap(autoreset_step)`,
     but the resets are only computed in steps where some env finished (a `lax.cond` on
     the whole batch; resetting a lander costs a physics step, and most steps end no
-    episode). state leaves [n, ...], action [n, act].
+    episode), and with `reset_chunk` = c > 0 only for the envs that finished, c at a
+    time (`reset_finished`); 0 resets the whole batch; None takes
+    `default_reset_chunk(n)`. state leaves [n, ...], action [n, act].
     Under an outer vmap (over seeds) the cond becomes a select and both sides run,
     unless that vmap's `axis_name` is given (`any_across`)."""
     stepped, rng, reset_key, done = _step_batch(world, state, action, params)
+    n = done.shape[0]
+    chunk = default_reset_chunk(n) if reset_chunk is None else int(reset_chunk)
 
     def with_resets(_):
-        fresh = jax.vmap(world.reset, in_axes=(0, None))(reset_key, params)
+        if 0 < chunk < n:
+            fresh = reset_finished(world, params, reset_key, done, chunk)
+        else:
+            fresh = jax.vmap(world.reset, in_axes=(0, None))(reset_key, params)
         return _restart_finished(stepped, fresh, done, rng)
 
     def without_resets(_):

@@ -201,7 +201,11 @@ def test_released_copilot_loads():
     assert np.isfinite(lambda_param)
 
 
-def test_batched_autoreset_matches_core_autoreset():
+@pytest.mark.parametrize("reset_chunk", [0, 1, 4])
+def test_batched_autoreset_matches_core_autoreset(reset_chunk):
+    """The same bits as vmap(autoreset_step), whether the whole batch is reset (0) or
+    only the finished envs, one (1) or four at a time (4: all six end together at the
+    time limit, so a second, overlapping chunk resets the last two)."""
     from rsajax.envs import autoreset_step, make
 
     world, params = make("affine")
@@ -211,7 +215,9 @@ def test_batched_autoreset_matches_core_autoreset():
                                                      params)  # fmt: skip
     state = state.replace(info={**state.info, "final_obs": state.obs})
     ref_step = jax.jit(jax.vmap(lambda s, a: autoreset_step(world, s, a, params)))
-    new_step = jax.jit(lambda s, a: core.batched_autoreset_step(world, s, a, params))
+    new_step = jax.jit(
+        lambda s, a: core.batched_autoreset_step(world, s, a, params, reset_chunk=reset_chunk)
+    )
     ref, new = state, state
     ends = 0
     for t in range(12):
