@@ -153,10 +153,19 @@ class LunarParams:
     # host to read its predicate, so grouping passes trades idle passes for fewer waits
     position_unroll: int = struct.field(pytree_node=False, default=1)
     block_motor: bool = struct.field(pytree_node=False, default=False)
-    # the velocity sweeps in closed form where no clamp changes branch (the same sweeps
-    # up to float rounding; envs where a clamp changes are swept one sweep at a time):
-    # see lunar_physics._affine_sweeps and docs/lunar.md
-    affine_sweeps: bool = struct.field(pytree_node=False, default=True)
+    # the velocity sweeps in closed form (matrix powers) where no clamp changes branch,
+    # the sequential sweeps elsewhere: faster, but off by default because float32
+    # rounding of the powers moves trajectories away from Box2D's beyond the replay
+    # tests' bounds (lunar_physics._affine_sweeps, docs/lunar.md)
+    closed_form_sweeps: bool = struct.field(pytree_node=False, default=False)
+    # CPU, under vmap: every env takes the joint-only velocity sweeps and up to 4
+    # joint-only position passes, and only the envs with contact points (or positions
+    # not solved by then) are gathered in chunks and solved in full. An empty manifold
+    # slot adds exact zeros, so the in-flight envs get the full solver's bits; the
+    # gathered envs agree with it to float32 rounding (lunar_physics.
+    # _contact_compacted_solver, _compacted_position_solver). Off: every env sweeps its
+    # four empty slots, and the batch's position loop runs until its slowest env is done.
+    compact_contacts: bool = struct.field(pytree_node=False, default=True)
 
 
 _STATIC_INT_FIELDS = (
@@ -203,7 +212,8 @@ def validate_params(params: LunarParams) -> LunarParams:
                 raise ValueError(f"LunarParams.{field} must be a non-negative int, got {value!r}")
             continue
         if field in (
-            "hull_vertices", "hull_local_center", "unroll_loops", "block_motor", "affine_sweeps"
+            "hull_vertices", "hull_local_center", "unroll_loops", "block_motor",
+            "closed_form_sweeps", "compact_contacts",
         ):  # fmt: skip
             continue
         try:

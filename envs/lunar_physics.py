@@ -862,7 +862,17 @@ def _sweep_functions(jc, max_motor, block, cc, friction):
 
 
 def _velocity_sweeps(
-    vel, w, impulse, motor_impulse, jc, max_motor, n_joint_only, contacts, unroll, affine=False
+    vel,
+    w,
+    impulse,
+    motor_impulse,
+    jc,
+    max_motor,
+    n_joint_only,
+    contacts,
+    unroll,
+    affine=False,
+    compact=True,
 ):
     """Box2D's velocity iterations: `n_joint_only` sweeps of the two joints, then (if
     `contacts` = (cc, ni, ti, friction, n_full)) `n_full` sweeps of joints then contacts.
@@ -870,6 +880,8 @@ def _velocity_sweeps(
     vel [3, 2], w [3], impulse [2, 3], motor_impulse [2]; cc per (leg, slot), ni/ti
     [2, 2, 2]. With `affine`, each run of sweeps goes through `_affine_sweeps` where its
     clamps hold (the same sweeps in closed form), and the sequential sweeps otherwise.
+    With `compact` (and contacts, on a CPU), a batch sweeps its envs' empty contact slots
+    only where some slot has points (`_contact_compacted_solver`).
     Returns (vel, w, impulse, motor_impulse, ni, ti), closed_form []: ni/ti None
     without contacts, closed_form whether the closed form was used."""
     block = bool(jc["block_motor"])
@@ -882,6 +894,10 @@ def _velocity_sweeps(
     args = (vel, w, impulse, motor_impulse, arrays, max_motor, cc, ni, ti, friction)
     if affine and max(n_joint_only, n_full) >= AFFINE_MIN_SWEEPS:
         return _affine_solver(static)(*args)
+    if compact and cc is not None and n_full > 0 and jax.default_backend() == "cpu":
+        # on a GPU the contacts widen the sweeps without deepening them, and a loop
+        # over gathered chunks would cost a host sync per trip
+        return _contact_compacted_solver(static)(*args), jnp.zeros((), bool)
     return _sequential_sweeps(static, *args), jnp.zeros((), bool)
 
 
@@ -918,6 +934,92 @@ def _sequential_sweeps(static, vel, w, impulse, motor_impulse, jc, max_motor, cc
     carry = (bodies, (jimp, motor, _pairs(ni), _pairs(ti)))
     bodies, (jimp, motor, ni, ti) = _loop(n_full, full_sweep, carry, unroll)
     return _carry_out(bodies, jimp, motor, ni, ti)
+
+
+def _redo_in_chunks(out, redo, args, mask, chunk):
+    """`out` ([B, ...] leaves) with the rows where `mask` [B] replaced by `redo`'s, which
+    is computed on the masked rows only, gathered `chunk` at a time in a while loop.
+
+    redo(*args) -> a tree like `out`, for one env (it is vmapped over a chunk); args'
+    leaves have the batch axis first. A batch pays for `redo` in proportion to the
+    masked rows, not to B."""
+    size = mask.shape[0]
+    chunk = max(1, min(int(chunk), size))
+    order = jnp.argsort(~mask, stable=True)  # the masked rows first, in row order
+    n_masked = jnp.sum(mask.astype(jnp.int32))
+
+    def more(state):
+        return state[0] * chunk < n_masked
+
+    def next_chunk(state):
+        k, out = state
+        # the last chunk may start earlier so it stays inside the batch; `take` keeps
+        # the unmasked rows it then covers as they were
+        first = jnp.minimum(k * chunk, size - chunk)
+        rows = jax.lax.dynamic_slice_in_dim(order, first, chunk)
+        take = (first + jnp.arange(chunk)) < n_masked
+        new = jax.vmap(redo)(*jax.tree.map(lambda x: x[rows], args))
+
+        def merge(n, o):
+            return o.at[rows].set(jnp.where(take.reshape((-1,) + (1,) * (n.ndim - 1)), n, o[rows]))
+
+        return k + 1, jax.tree.map(merge, new, out)
+
+    return jax.lax.while_loop(more, next_chunk, (jnp.zeros((), jnp.int32), out))[1]
+
+
+def _broadcast_unbatched(axis_size, in_batched, args):
+    """A custom_vmap rule's args with every unbatched leaf given the batch axis."""
+    return jax.tree.map(
+        lambda x, batched: x if batched else jnp.broadcast_to(x, (axis_size, *jnp.shape(x))),
+        args,
+        tuple(in_batched),
+    )
+
+
+def _contact_chunk(batch: int) -> int:
+    return max(16, batch // 16)
+
+
+@functools.cache
+def _contact_compacted_solver(static):
+    """`_sequential_sweeps` for a batch in which most envs touch nothing.
+
+    A manifold slot without points changes no velocity or impulse (its impulses are
+    masked to 0 and added as exact zeros), so for an env whose slots are all empty the
+    full sweeps are the joint-only sweeps, to the bit. Under vmap every env takes the
+    joint-only sweeps (a third of a full sweep's arithmetic) and the envs with contact
+    points are gathered, `_contact_chunk` at a time, and swept in full. For one env:
+    a conditional."""
+    from jax.custom_batching import custom_vmap
+
+    block, n_joint_only, n_full, _, unroll = static
+    air_static = (block, n_joint_only + n_full, 0, True, unroll)
+
+    def air(vel, w, impulse, motor_impulse, jc, max_motor, cc, ni, ti, friction):
+        out = _sequential_sweeps(air_static, vel, w, impulse, motor_impulse, jc, max_motor,
+                                 None, None, None, None)  # fmt: skip
+        return (*out[:4], ni, ti)
+
+    def full(*args):
+        return _sequential_sweeps(static, *args)
+
+    def touching(cc):
+        return jnp.any(cc["count"] > 0)
+
+    @custom_vmap
+    def solve(*args):
+        return jax.lax.cond(touching(args[6]), full, air, *args)
+
+    @solve.def_vmap
+    def _rule(axis_size, in_batched, *args):
+        args = _broadcast_unbatched(axis_size, in_batched, args)
+        out = jax.vmap(air)(*args)
+        mask = jax.vmap(touching)(args[6])
+        out = _redo_in_chunks(out, full, args, mask, _contact_chunk(axis_size))
+        return out, jax.tree.map(lambda _: True, out)
+
+    return solve
 
 
 # ------------------------------------------------------- the sweeps in closed form
@@ -973,14 +1075,18 @@ def _affine_sweeps(sweep, carry, n):
 
     (v3, dp3), linear, (codes_3, friction_3) = jax.linearize(one, v2, has_aux=True)
     cols_v, cols_p = jax.vmap(linear)(jnp.eye(_N_VEL, dtype=F32))  # [9 in, 9 out], [9, P]
+    # In increments about the second sweep's state (w = v - v2, q = p - p2) the map is
+    # w' = A w + d, q' = q + C w + dp3, with d = v3 - v2 and dp3 straight from the
+    # third sweep. Written about the origin instead (offset b = v3 - A v2), the
+    # rounding of b, the difference of two large terms, is summed over every power:
+    # 2.2e-3 of free-flight error against Box2D, beyond the replay test's 1e-3.
     a = cols_v.T
     c = cols_p.T
-    b = v3 - a @ v2
-    e = dp3 - c @ v2
+    d = v3 - v2
     a_hat = jnp.zeros((_N_VEL + 1, _N_VEL + 1), F32)
-    a_hat = a_hat.at[:_N_VEL, :_N_VEL].set(a).at[:_N_VEL, _N_VEL].set(b).at[_N_VEL, _N_VEL].set(1.0)
-    c_hat = jnp.concatenate([c, e[:, None]], axis=1)  # [P, 10]
-    u2 = jnp.concatenate([v2, jnp.ones((1,), F32)])
+    a_hat = a_hat.at[:_N_VEL, :_N_VEL].set(a).at[:_N_VEL, _N_VEL].set(d).at[_N_VEL, _N_VEL].set(1.0)
+    c_hat = jnp.concatenate([c, dp3[:, None]], axis=1)  # [P, 10]
+    u2 = jnp.zeros((_N_VEL + 1,), F32).at[_N_VEL].set(1.0)  # (w, 1) with w = 0
 
     # m = n - 2 sweeps by binary powers: (power, sum of lower powers) for a = 1, then
     # a -> 2a (and 2a + 1) along m's bits; each intermediate a is a checkpoint.
@@ -996,7 +1102,7 @@ def _affine_sweeps(sweep, carry, n):
         checkpoints.append((power @ u2, total @ u2))
     u = jnp.stack([cp[0] for cp in checkpoints])  # [K, 10]
     s = jnp.stack([cp[1] for cp in checkpoints])
-    vs = u[:, :_N_VEL]
+    vs = v2[None, :] + u[:, :_N_VEL]
     ps = p2[None, :] + s @ c_hat.T  # [K, P]
 
     def recheck(v, p):
@@ -1038,7 +1144,7 @@ def _affine_velocity_sweeps(
     return _carry_out(bodies, jimp, motor, ni, ti), ok & ok_f
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _affine_solver(static):
     """The velocity sweeps as one function with its own batching rule.
 
@@ -1061,38 +1167,9 @@ def _affine_solver(static):
 
     @solve.def_vmap
     def _rule(axis_size, in_batched, *args):
-        args = jax.tree.map(
-            lambda x, batched: x if batched else jnp.broadcast_to(x, (axis_size, *jnp.shape(x))),
-            args,
-            tuple(in_batched),
-        )
+        args = _broadcast_unbatched(axis_size, in_batched, args)
         out, ok = jax.vmap(fast)(*args)
-        chunk = min(axis_size, max(64, axis_size // 8))
-        order = jnp.argsort(ok, stable=True)  # the envs to sweep again first
-        n_bad = jnp.sum(~ok)
-
-        def cond_fn(state):
-            return state[0] * chunk < n_bad
-
-        def body_fn(state):
-            k, out = state
-            # the last chunk may start earlier (dynamic_slice keeps inside the batch);
-            # sweeping an env twice from the same inputs gives the same result
-            first = jnp.minimum(k * chunk, axis_size - chunk)
-            idx = jax.lax.dynamic_slice_in_dim(order, first, chunk)
-            take = (first + jnp.arange(chunk)) < n_bad
-            redo = jax.vmap(slow)(*jax.tree.map(lambda x: x[idx], args))
-            merged = jax.tree.map(
-                lambda new, old: jnp.where(
-                    take.reshape((-1,) + (1,) * (new.ndim - 1)), new, old[idx]
-                ),
-                redo,
-                out,
-            )
-            out = jax.tree.map(lambda o, m: o.at[idx].set(m), out, merged)
-            return k + 1, out
-
-        _, out = jax.lax.while_loop(cond_fn, body_fn, (jnp.zeros((), jnp.int32), out))
+        out = _redo_in_chunks(out, slow, args, ~ok, min(axis_size, max(64, axis_size // 8)))
         return (out, ok), jax.tree.map(lambda _: True, (out, ok))
 
     return solve
@@ -1246,6 +1323,54 @@ def _position_iterations(com, ang, jp, mans, ma, ia, mb, ib, n, unroll=1):
     return com, ang, solved
 
 
+POSITION_FIRST_PASSES = 4
+
+
+def _solve_positions(com, ang, jp, mans, ma, ia, mb, ib, n, unroll, compact):
+    """`_position_iterations`, on a CPU under vmap (`compact`) through
+    `_compacted_position_solver` (same results per env)."""
+    if compact and mans is not None and n > POSITION_FIRST_PASSES:
+        if jax.default_backend() == "cpu":
+            return _compacted_position_solver(n)(com, ang, jp, mans, ma, ia, mb, ib)
+    return _position_iterations(com, ang, jp, mans, ma, ia, mb, ib, n, unroll)
+
+
+@functools.cache
+def _compacted_position_solver(n):
+    """Box2D's position iterations for a batch whose envs mostly finish in a few passes.
+
+    Under vmap the early exit waits for the batch's slowest env: one lander pressed into
+    the ground made every env of the batch run up to n passes of joints and contacts.
+    Here every env first runs at most `POSITION_FIRST_PASSES` passes of its joints alone
+    (an empty contact slot moves nothing, to the bit); the envs with contact points, and
+    those not solved by then, are gathered `_contact_chunk` at a time and run Box2D's
+    passes from the start. For one env: `_position_iterations` itself."""
+    from jax.custom_batching import custom_vmap
+
+    def full(com, ang, jp, mans, ma, ia, mb, ib):
+        return _position_iterations(com, ang, jp, mans, ma, ia, mb, ib, n)
+
+    def joints_first(com, ang, jp, mans, ma, ia, mb, ib):
+        return _position_iterations(com, ang, jp, None, ma, ia, mb, ib, POSITION_FIRST_PASSES)
+
+    def touching(mans):
+        return jnp.any(jnp.stack([man["count"] > 0 for leg in mans for man in leg]))
+
+    @custom_vmap
+    def solve(*args):
+        return full(*args)
+
+    @solve.def_vmap
+    def _rule(axis_size, in_batched, *args):
+        args = _broadcast_unbatched(axis_size, in_batched, args)
+        out = jax.vmap(joints_first)(*args)
+        redo = jax.vmap(touching)(args[3]) | ~out[2]
+        out = _redo_in_chunks(out, full, args, redo, _contact_chunk(axis_size))
+        return out, jax.tree.map(lambda _: True, out)
+
+    return solve
+
+
 # ----------------------------------------------------------------------------- the step
 
 
@@ -1310,7 +1435,7 @@ def _step_in_air(bodies, mem, params, vel_iters, pos_iters, unroll):
 
     (vel, w, impulse, motor_impulse, _, _), closed_form = _velocity_sweeps(
         vel, w, impulse, motor_impulse, jc, max_motor, vel_iters, None, unroll,
-        params.affine_sweeps,
+        params.closed_form_sweeps,
     )  # fmt: skip
     vel, w, com, ang = _integrate(bodies, vel, w, dt)
 
@@ -1464,7 +1589,8 @@ def step(
     contact_iters = min(params.contact_iterations, vel_iters)
     (vel, w, impulse, motor_impulse, ni, ti), closed_form = _velocity_sweeps(
         vel, w, impulse, motor_impulse, jc, max_motor, vel_iters - contact_iters,
-        (cc, ni, ti, friction, contact_iters), unroll, params.affine_sweeps,
+        (cc, ni, ti, friction, contact_iters), unroll, params.closed_form_sweeps,
+        params.compact_contacts,
     )  # fmt: skip
 
     # 4. integrate positions with Box2D's per-step caps
@@ -1473,9 +1599,10 @@ def step(
     # 5. position constraints, with Box2D's early exit
     jp = _joint_position_consts(params, new_state, motor_mass)
     mans = [[_position_consts(m, leg, slot) for slot in range(N_SLOTS)] for leg in range(2)]
-    com, ang, position_solved = _position_iterations(
-        com, ang, jp, mans, ma, ia, mb, ib, pos_iters, params.position_unroll
-    )
+    com, ang, position_solved = _solve_positions(
+        com, ang, jp, mans, ma, ia, mb, ib, pos_iters, params.position_unroll,
+        params.compact_contacts,
+    )  # fmt: skip
 
     # 6. sleep
     vel, w, sleep_time, falls_asleep = _sleep(vel, w, mem.sleep_time, position_solved, dt)

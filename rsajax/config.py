@@ -85,6 +85,12 @@ class EnvConfig:
     latency of its 240 sequential sweeps, and k passes per trip cut its loop trips
     k-fold at the price of a longer compile (docs/performance.md); on a CPU leave it 1
     (there the position loop's grouped passes would be computed for nothing)."""
+    closed_form_sweeps: bool = False
+    """Lunar worlds: compute the velocity sweeps in closed form (powers of the sweep's
+    affine map) wherever no clamp changes branch, and sequentially elsewhere
+    (`LunarParams.closed_form_sweeps`). A speed setting that is not exact: float32
+    rounding of the powers moves trajectories off Box2D's (docs/lunar.md), so it is off
+    by default and the paper's presets leave it off."""
     reset_pool: int = 0
     """Fresh env states made ahead, per rollout (0: off). With P > 0 each rollout first
     resets P envs at once on fresh keys, and an env that finishes during the rollout
@@ -597,6 +603,11 @@ def validate(config: TrainConfig) -> None:
         e.solver_unroll == 1 or e.name.startswith("lunar"),
         "env.solver_unroll",
         f"only the lunar worlds have a Box2D solver to unroll; {e.name!r} has none (set 1)",
+    )
+    _require(
+        not e.closed_form_sweeps or e.name.startswith("lunar"),
+        "env.closed_form_sweeps",
+        f"only the lunar worlds have Box2D velocity sweeps; {e.name!r} has none (set false)",
     )
 
     p = c.pilot

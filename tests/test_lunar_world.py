@@ -288,6 +288,70 @@ def test_autoreset_draws_fresh_episodes():
     assert not np.array_equal(np.asarray(s1.info["rng"]), np.asarray(s2.info["rng"]))
 
 
+def test_resetting_only_the_finished_landers_gives_the_same_bits():
+    """`batched_autoreset_step` resetting the finished envs 3 at a time gives the bits of
+    resetting the whole batch: each lander's reset depends on its own key only, and
+    batching it in chunks changes no arithmetic. Crashes (random throttle) and the
+    time limit (max_steps 6) end episodes on different steps, up to all 8 at once.
+    (Against `vmap(autoreset_step)` both differ in the reward's last bit on some
+    steps: XLA fuses the two programs' reward arithmetic differently.)"""
+    from rsajax.envs.core import batched_autoreset_step
+
+    params = PARAMS.replace(
+        velocity_iterations=6, contact_iterations=6, position_iterations=3,
+        reset_velocity_iterations=6, reset_position_iterations=3, max_steps=6,
+    )  # fmt: skip
+    n = 8
+    states = jax.vmap(LANDER.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(4), n),
+                                                       params)  # fmt: skip
+
+    def stepper(chunk):
+        return jax.jit(lambda s, a: batched_autoreset_step(LANDER, s, a, params, reset_chunk=chunk))
+
+    whole, chunked = stepper(0), stepper(3)
+    ref, new, ends = states, states, []
+    for t in range(14):
+        action = jax.random.uniform(jax.random.PRNGKey(t), (n, 2), minval=-1.0, maxval=1.0)
+        ref, new = whole(ref, action), chunked(new, action)
+        ends.append(int(np.sum(np.asarray(ref.done))))
+        for x, y in zip(jax.tree.leaves(ref), jax.tree.leaves(new), strict=True):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=f"step {t}")
+    assert max(ends) > 3 and sum(ends) > max(ends)  # a step with several chunks, and more
+
+
+def test_compacted_contact_sweeps_match_the_full_sweeps():
+    """`compact_contacts` (the default): from the same states, one step gives the full
+    sweeps' bits for every env in flight, and float32 rounding's difference for the envs
+    with contact points (they are swept in a gathered chunk, which XLA compiles apart).
+    States: 48 landers falling with little throttle, some on the ground."""
+    params = PARAMS.replace(velocity_iterations=8, contact_iterations=8, position_iterations=4)
+    full = params.replace(compact_contacts=False)
+    n = 48
+    states = jax.vmap(LANDER.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(7), n),
+                                                       params)  # fmt: skip
+    key = jax.random.PRNGKey(8)
+
+    def fall(s, k):
+        a = jax.random.uniform(k, (n, 2), minval=-1.0, maxval=0.1)
+        return jax.vmap(lambda x, y: LANDER.step(x, y, full))(s, a), None
+
+    states = jax.jit(lambda s: jax.lax.scan(fall, s, jax.random.split(key, 70))[0])(states)
+    action = jax.random.uniform(jax.random.PRNGKey(9), (n, 2), minval=-1.0, maxval=1.0)
+    one = {
+        name: jax.jit(jax.vmap(lambda x, y, p=p: LANDER.step(x, y, p)))(states, action)
+        for name, p in (("full", full), ("compact", params))
+    }
+    # the step records the manifolds it swept (a segment per slot with points)
+    segments = np.asarray(one["full"].pipeline_state.memory.contact_segment)
+    touching = np.any(segments >= 0, axis=(1, 2))
+    assert 0 < touching.sum() < n
+    for x, y in zip(jax.tree.leaves(one["full"]), jax.tree.leaves(one["compact"]), strict=True):
+        x, y = np.asarray(x), np.asarray(y)
+        np.testing.assert_array_equal(x[~touching], y[~touching])
+        if np.issubdtype(x.dtype, np.floating):
+            np.testing.assert_allclose(x[touching], y[touching], rtol=1e-5, atol=1e-5)
+
+
 @pytest.mark.slow  # 30 s of compiling; the trainer's tests jit, vmap and scan the lander too
 def test_jit_vmap_scan_rollout():
     n, t = 3, 6

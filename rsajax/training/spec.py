@@ -162,6 +162,8 @@ def make_config_world(env_cfg) -> tuple:
     if env_cfg.solver_unroll != 1:  # a static field: part of the compiled program
         k = env_cfg.solver_unroll
         world_params = world_params.replace(sweep_unroll=k, position_unroll=k)
+    if env_cfg.closed_form_sweeps:
+        world_params = world_params.replace(closed_form_sweeps=True)
     return world, world_params
 
 
