@@ -208,9 +208,11 @@ def reset_finished(
 
     reset_key [n, 2], done [n] bool. Returns a batch of states [n, ...] whose row i is
     `world.reset(reset_key[i], params)` wherever done[i] (the same bits as resetting
-    the whole batch); the other rows are unspecified (callers pick by `done`). The
-    finished envs are gathered in env order and reset `chunk` at a time in a while
-    loop, so a step where few envs finished pays for one call of `chunk` resets."""
+    the whole batch, for chunks of 3 envs or more: XLA compiles a batch of one or two to
+    other code, whose transcendental functions may differ in the last bit); the other
+    rows are unspecified (callers pick by `done`). The finished envs are gathered in env
+    order and reset `chunk` at a time in a while loop, so a step where few envs finished
+    pays for one call of `chunk` resets."""
     n = done.shape[0]
     chunk = max(1, min(int(chunk), n))
     reset_batch = jax.vmap(world.reset, in_axes=(0, None))

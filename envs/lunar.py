@@ -161,8 +161,8 @@ class LunarParams:
     # CPU, under vmap: every env takes the joint-only velocity sweeps and up to 4
     # joint-only position passes, and only the envs with contact points (or positions
     # not solved by then) are gathered in chunks and solved in full. An empty manifold
-    # slot adds exact zeros, so the in-flight envs get the full solver's bits; the
-    # gathered envs agree with it to float32 rounding (lunar_physics.
+    # slot adds exact zeros, so the in-flight envs solved within 4 passes get the full
+    # solver's bits; the gathered envs agree with it to float32 rounding (lunar_physics.
     # _contact_compacted_solver, _compacted_position_solver). Off: every env sweeps its
     # four empty slots, and the batch's position loop runs until its slowest env is done.
     compact_contacts: bool = struct.field(pytree_node=False, default=True)

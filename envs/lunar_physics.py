@@ -27,7 +27,11 @@ The hull's own ground contact is detected but not solved: a hull touching the gr
 ends the episode (game over) in the same step, so its contact impulses never matter.
 
 Everything is written for one env (vmap for a batch): small fixed-size arrays,
-`jnp.where` instead of branches, one-hot selection instead of gathers, float32.
+`jnp.where` instead of branches, one-hot selection instead of gathers, float32. Two
+parts have their own batching rules (`custom_vmap`) on a CPU: steps 3 and 5 run every
+env's joints alone and gather only the envs with contact points (or positions unsolved
+after 4 passes) for the full solve (`LunarParams.compact_contacts`), and with
+`closed_form_sweeps` step 3 runs in closed form where its clamps hold.
 Body arrays hold the hull at index 0 and the legs at 1 and 2 (leg 0 is the one on
 the +x side, as the observation's index 6). Positions here are centres of mass.
 """
@@ -978,6 +982,8 @@ def _broadcast_unbatched(axis_size, in_batched, args):
 
 
 def _contact_chunk(batch: int) -> int:
+    """Envs per gathered chunk: a sixteenth of the batch, at least 16 (narrower chunks
+    pay the same per-call cost for less work, and 1-2 envs compile to other code)."""
     return max(16, batch // 16)
 
 

@@ -321,8 +321,9 @@ def test_resetting_only_the_finished_landers_gives_the_same_bits():
 
 def test_compacted_contact_sweeps_match_the_full_sweeps():
     """`compact_contacts` (the default): from the same states, one step gives the full
-    sweeps' bits for every env in flight, and float32 rounding's difference for the envs
-    with contact points (they are swept in a gathered chunk, which XLA compiles apart).
+    solver's bits for every env in flight (their positions are solved within the first
+    4 joint-only passes here), and float32 rounding's difference for the envs with
+    contact points (they are solved in a gathered chunk, which XLA compiles apart).
     States: 48 landers falling with little throttle, some on the ground."""
     params = PARAMS.replace(velocity_iterations=8, contact_iterations=8, position_iterations=4)
     full = params.replace(compact_contacts=False)
