@@ -54,7 +54,8 @@ def make_count(pilot, n_episodes: int, params, world=lunar.LUNAR_LANDER):
             flying = ~jnp.any(memory.contact_segment >= 0, axis=(1, 2))
             live_steps = live_steps + jnp.sum(live)
             in_flight = in_flight + jnp.sum(live * flying)
-            closed = closed + jnp.sum(live * memory.closed_form)
+            if memory.closed_form is not None:  # recorded with closed_form_sweeps only
+                closed = closed + jnp.sum(live * memory.closed_form)
             states = jax.tree.map(
                 lambda new, old: jnp.where(
                     finished.reshape(finished.shape + (1,) * (new.ndim - 1)), old, new

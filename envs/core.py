@@ -32,7 +32,7 @@ constants, a pytree, so it can be vmapped or randomised per env.
 every reset (no cached first state) and keeps the finished episode's last observation
 in `info["final_obs"]`. Its batched forms (`batched_autoreset_step`, and
 `pooled_autoreset_step` over states made ahead by `make_reset_pool`) share its merge of
-the finished and the fresh episodes and give the same bits as `vmap(autoreset_step)`.
+the finished and the fresh episodes and compute what `vmap(autoreset_step)` computes.
 """
 
 from __future__ import annotations
@@ -246,8 +246,10 @@ def batched_autoreset_step(
     axis_name: str | None = None,
     reset_chunk: int | None = None,
 ) -> State:
-    """`autoreset_step` for a batch of envs, bit-identical to `jax.vmap(autoreset_step)`,
-    but the resets are only computed in steps where some env finished (a `lax.cond` on
+    """`autoreset_step` for a batch of envs, as `jax.vmap(autoreset_step)` computes it (bit
+    for bit on the affine world; on the lander the reward may differ in its last bit, XLA
+    fusing the two programs' arithmetic differently), but the resets are only computed
+    in steps where some env finished (a `lax.cond` on
     the whole batch; resetting a lander costs a physics step, and most steps end no
     episode), and with `reset_chunk` = c > 0 only for the envs that finished, c at a
     time (`reset_finished`); 0 resets the whole batch; None takes
@@ -257,6 +259,8 @@ def batched_autoreset_step(
     stepped, rng, reset_key, done = _step_batch(world, state, action, params)
     n = done.shape[0]
     chunk = default_reset_chunk(n) if reset_chunk is None else int(reset_chunk)
+    if chunk < 0:
+        raise ValueError(f"reset_chunk must be >= 0 (0: the whole batch), got {reset_chunk}")
 
     def with_resets(_):
         if 0 < chunk < n:

@@ -529,7 +529,7 @@ class LunarWorld:
         target [3]; `key` seeds the episode's later randomness (info["rng"])."""
         terrain, helipad = make_terrain(heights, jnp.asarray(pad_chunk, jnp.int32), params)
         bodies = initial_bodies(force, params)
-        memory = phys.initial_memory()
+        memory = phys.initial_memory(params.closed_form_sweeps)
         bodies, memory = _physics(bodies, memory, terrain, jnp.zeros((), bool), params, True)
         ps = LunarState(
             bodies=bodies,

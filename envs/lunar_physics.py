@@ -92,8 +92,10 @@ class SolverMemory:
     contact_id [2, 2, 2] int32 feature keys, normal_impulse / tangent_impulse [2, 2, 2],
     leg_touching [2, 10] bool (leg x segment manifold had points), leg_contact [2] bool
     (the listener's ground_contact flags), hull_touching [] bool, sleep_time [3],
-    awake [] bool, closed_form [] bool (the last step's velocity sweeps came from
-    `_affine_sweeps`; a diagnostic: nothing reads it back).
+    awake [] bool, closed_form [] bool or None (with `closed_form_sweeps` only: the last
+    step's velocity sweeps came from `_affine_sweeps`; a diagnostic, nothing reads it
+    back; None otherwise, so the default world's state keeps the leaves it had and
+    checkpoints taken before the field existed still restore).
     """
 
     joint_impulse: jax.Array
@@ -108,11 +110,12 @@ class SolverMemory:
     hull_touching: jax.Array
     sleep_time: jax.Array
     awake: jax.Array
-    closed_form: jax.Array
+    closed_form: jax.Array | None = None
 
 
-def initial_memory() -> SolverMemory:
-    """A fresh world's memory: no impulses, no contacts, awake."""
+def initial_memory(closed_form_sweeps: bool = False) -> SolverMemory:
+    """A fresh world's memory: no impulses, no contacts, awake (`closed_form` recorded
+    only for a world with `closed_form_sweeps`)."""
     return SolverMemory(
         joint_impulse=jnp.zeros((2, 3), F32),
         motor_impulse=jnp.zeros((2,), F32),
@@ -126,7 +129,7 @@ def initial_memory() -> SolverMemory:
         hull_touching=jnp.zeros((), bool),
         sleep_time=jnp.zeros((3,), F32),
         awake=jnp.ones((), bool),
-        closed_form=jnp.zeros((), bool),
+        closed_form=jnp.zeros((), bool) if closed_form_sweeps else None,
     )
 
 
@@ -1035,10 +1038,12 @@ def _contact_compacted_solver(static):
 # clamped ones add nothing once their accumulated impulse sits on its bound), and
 # the accumulated impulses grow by amounts linear in the velocities. So after two
 # sequential sweeps (the second with the same branches as the third, so that every
-# clamped impulse is on its bound), the remaining m sweeps are u_m = A^m u and
-# p_m = p + C (A^0 + ... + A^(m-1)) u, with u = (v, 1) and A the sweep's 10 x 10
-# augmented matrix (its linearisation: exact, the map being affine), formed by
-# repeated squaring in about 2 log2(m) products instead of m dependent sweeps. The
+# clamped impulse is on its bound), the remaining m sweeps, in increments about the
+# second sweep's state (w = v - v2), are u_m = A^m u and p_m = p2 + C' (A^0 + ... +
+# A^(m-1)) u, with u = (0, 1), A the sweep's 10 x 10 augmented matrix (its
+# linearisation, exact for an affine map, with the third sweep's increment as its
+# offset column), formed by repeated squaring in about 2 log2(m) products instead of
+# m dependent sweeps. The
 # branches are checked by sweeping again from the states after 2^k-ish sweeps (every
 # intermediate power is at hand) and after the last; an env whose branches changed,
 # or whose friction is at its bound (the tangent impulse then follows the previous
@@ -1456,7 +1461,7 @@ def _step_in_air(bodies, mem, params, vel_iters, pos_iters, unroll):
         limit_state=new_state,
         sleep_time=sleep_time,
         awake=~asleep,
-        closed_form=closed_form,
+        closed_form=closed_form if params.closed_form_sweeps else None,
     )
     return Bodies(com=com, angle=ang, vel=vel, angvel=w), new_mem
 
@@ -1642,7 +1647,7 @@ def step(
         hull_touching=mem.hull_touching | hull_touch | hull_deep,
         sleep_time=sleep_time,
         awake=~falls_asleep,
-        closed_form=closed_form,
+        closed_form=closed_form if params.closed_form_sweeps else None,
     )
     return new_bodies, new_mem
 

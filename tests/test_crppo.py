@@ -231,6 +231,12 @@ def test_batched_autoreset_matches_core_autoreset(reset_chunk):
     assert np.any(np.asarray(ref.info["crash"]) > 0) or ends >= n  # both branches ran
 
 
+def test_batched_autoreset_refuses_a_negative_reset_chunk():
+    world, params, state = _affine_batch(4)
+    with pytest.raises(ValueError, match="reset_chunk must be >= 0"):
+        core.batched_autoreset_step(world, state, jnp.zeros((4, 2)), params, reset_chunk=-1)
+
+
 def _affine_batch(n, max_steps=5):
     from rsajax.envs import make
 

@@ -319,6 +319,24 @@ def test_resetting_only_the_finished_landers_gives_the_same_bits():
     assert max(ends) > 3 and sum(ends) > max(ends)  # a step with several chunks, and more
 
 
+def test_the_closed_form_flag_is_a_leaf_only_where_the_closed_form_runs():
+    """The default world's state keeps the leaves it had before `closed_form_sweeps`
+    existed, so training checkpoints written then still restore (their env states are
+    part of the train state); with the closed form on, reset and step both carry the
+    flag, so a scan's carry keeps one structure."""
+    action = jnp.asarray([0.5, 0.0])
+    default = PARAMS.replace(velocity_iterations=8, contact_iterations=8, position_iterations=3)
+    for params, flagged in ((default, False), (default.replace(closed_form_sweeps=True), True)):
+        state = LANDER.reset(jax.random.PRNGKey(2), params)
+        stepped = jax.jit(lambda s, p=params: LANDER.step(s, action, p))(state)
+        for s in (state, stepped):
+            memory = s.pipeline_state.memory
+            assert (memory.closed_form is not None) == flagged
+        assert jax.tree.structure(state) == jax.tree.structure(stepped)
+    fresh = LANDER.reset(jax.random.PRNGKey(2), default)
+    assert len(jax.tree.leaves(fresh.pipeline_state.memory)) == 12  # SolverMemory's 12 arrays
+
+
 def test_compacted_contact_sweeps_match_the_full_sweeps():
     """`compact_contacts` (the default): from the same states, one step gives the full
     solver's bits for every env in flight (their positions are solved within the first
