@@ -106,6 +106,10 @@ def test_frozen():
         (["env.solver_unroll=0"], "env.solver_unroll"),
         (["env.fuel_term=false", "env.name=affine", "env.solver_unroll=4"], "env.solver_unroll"),
         (["env.reset_pool=-1"], "env.reset_pool"),
+        (
+            ["env.fuel_term=false", "env.name=affine", "env.closed_form_sweeps=true"],
+            "env.closed_form_sweeps",
+        ),  # fmt: skip
         (["ppo=3"], "ppo"),  # a section set to a scalar
         (["ppo.gamma=1.5"], "ppo.gamma"),
         (["pilot.kind=clever"], "pilot.kind"),
@@ -133,3 +137,11 @@ def test_derived_sizes():
     d = C.derived(C.load(None, ["total_steps=100000"]))
     assert (d.batch_size, d.n_minibatches, d.n_updates) == (32768, 128, 4)
     assert d.total_steps == 4 * 32768  # rounded up to whole updates
+
+
+def test_closed_form_sweeps_reaches_the_lander_params():
+    from rsajax.training.spec import make_config_world
+
+    on = C.load(None, ["env.closed_form_sweeps=true"])
+    assert make_config_world(on.env)[1].closed_form_sweeps is True
+    assert make_config_world(C.load(None, []).env)[1].closed_form_sweeps is False
