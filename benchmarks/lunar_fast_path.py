@@ -56,13 +56,7 @@ def make_count(pilot, n_episodes: int, params, world=lunar.LUNAR_LANDER):
             in_flight = in_flight + jnp.sum(live * flying)
             if memory.closed_form is not None:  # recorded with closed_form_sweeps only
                 closed = closed + jnp.sum(live * memory.closed_form)
-            states = jax.tree.map(
-                lambda new, old: jnp.where(
-                    finished.reshape(finished.shape + (1,) * (new.ndim - 1)), old, new
-                ),
-                nxt,
-                states,
-            )
+            states = lunar_fidelity.hold_finished(finished, nxt, states)
             finished = finished | (nxt.done > 0.5)
             return (states, pstate, finished, live_steps, in_flight, closed, key), None
 

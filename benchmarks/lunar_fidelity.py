@@ -61,6 +61,16 @@ def load_models(release: Path = RELEASE):
     }, copilot
 
 
+def hold_finished(finished, new, old):
+    """`new` states, except the envs where `finished` [n] keep `old`'s (one episode per
+    env: a finished env is masked, not restarted)."""
+    return jax.tree.map(
+        lambda n, o: jnp.where(finished.reshape(finished.shape + (1,) * (n.ndim - 1)), o, n),
+        new,
+        old,
+    )
+
+
 def make_fly(pilot, copilot_params, n_episodes, params, world=lunar.LUNAR_LANDER):
     """A jitted function key -> per-episode (success, crash, timeout, return, length)."""
     from rsajax.models import copilot as copilot_mod
@@ -93,13 +103,7 @@ def make_fly(pilot, copilot_params, n_episodes, params, world=lunar.LUNAR_LANDER
             crash = jnp.where(ended, nxt.info["crash"], crash)
             tout = jnp.where(ended, nxt.info["timeout"], tout)
             # finished envs keep their final state (masked), so nothing after counts
-            states = jax.tree.map(
-                lambda new, old: jnp.where(
-                    finished.reshape(finished.shape + (1,) * (new.ndim - 1)), old, new
-                ),
-                nxt,
-                states,
-            )
+            states = hold_finished(finished, nxt, states)
             finished = finished | ended
             return (states, pstate, finished, ret, length, succ, crash, tout, key), None
 

@@ -191,51 +191,71 @@ def _step_batch(world: World, state: State, action: jax.Array, params: Any):
     return stepped, keys[:, 0], keys[:, 1], stepped.done > 0.5
 
 
+def gather_chunk(n: int) -> int:
+    """Rows per gathered chunk (`redo_in_chunks`) for a batch of n: a sixteenth of the
+    batch, at least 16. Narrower chunks pay the same per-call cost for less work, and a
+    chunk of 1-2 rows compiles to other code, whose transcendental functions may
+    differ in the last bit."""
+    return max(16, n // 16)
+
+
+def redo_in_chunks(out: Any, redo: Any, args: Any, mask: jax.Array, chunk: int) -> Any:
+    """`out` ([B, ...] leaves) with the rows where `mask` [B] replaced by `redo`'s, which
+    is computed on the masked rows only, gathered `chunk` at a time in a while loop.
+
+    redo(*args) -> a tree like `out`, for one row (it is vmapped over a chunk); args'
+    leaves have the batch axis first. A batch pays for `redo` in proportion to the
+    masked rows, not to B. The unmasked rows keep `out`'s values."""
+    size = mask.shape[0]
+    chunk = max(1, min(int(chunk), size))
+    order = jnp.argsort(~mask, stable=True)  # the masked rows first, in row order
+    n_masked = jnp.sum(mask.astype(jnp.int32))
+
+    def more(state):
+        return state[0] * chunk < n_masked
+
+    def next_chunk(state):
+        k, out = state
+        # the last chunk may start earlier so it stays inside the batch: it then redoes
+        # some masked rows again (the same bits), and `take` keeps the unmasked ones
+        first = jnp.minimum(k * chunk, size - chunk)
+        rows = jax.lax.dynamic_slice_in_dim(order, first, chunk)
+        take = (first + jnp.arange(chunk)) < n_masked
+        new = jax.vmap(redo)(*jax.tree.map(lambda x: x[rows], args))
+
+        def merge(n, o):
+            return o.at[rows].set(jnp.where(take.reshape((-1,) + (1,) * (n.ndim - 1)), n, o[rows]))
+
+        return k + 1, jax.tree.map(merge, new, out)
+
+    return jax.lax.while_loop(more, next_chunk, (jnp.zeros((), jnp.int32), out))[1]
+
+
 def default_reset_chunk(n_envs: int) -> int:
-    """The `reset_chunk` `batched_autoreset_step` uses unless told: on a CPU a sixteenth
-    of the batch (at least 16), so a step pays for the resets of the envs that finished,
+    """The `reset_chunk` `batched_autoreset_step` uses unless told: on a CPU
+    `gather_chunk(n_envs)`, so a step pays for the resets of the envs that finished,
     not for the whole batch's; on an accelerator the whole batch (0), where a wider
     vmap costs little and every trip of a loop waits for the host."""
     if jax.default_backend() != "cpu":
         return 0
-    return max(16, n_envs // 16)
+    return gather_chunk(n_envs)
 
 
 def reset_finished(
     world: World, params: Any, reset_key: jax.Array, done: jax.Array, chunk: int
 ) -> State:
-    """Fresh states for the finished envs only, `chunk` envs per reset call.
+    """Fresh states for the finished envs only, `chunk` envs per reset call
+    (`redo_in_chunks`).
 
     reset_key [n, 2], done [n] bool. Returns a batch of states [n, ...] whose row i is
     `world.reset(reset_key[i], params)` wherever done[i] (the same bits as resetting
     the whole batch, for chunks of 3 envs or more: XLA compiles a batch of one or two to
     other code, whose transcendental functions may differ in the last bit); the other
-    rows are unspecified (callers pick by `done`). The finished envs are gathered in env
-    order and reset `chunk` at a time in a while loop, so a step where few envs finished
-    pays for one call of `chunk` resets."""
+    rows are unspecified (callers pick by `done`)."""
     n = done.shape[0]
-    chunk = max(1, min(int(chunk), n))
-    reset_batch = jax.vmap(world.reset, in_axes=(0, None))
-    shapes = jax.eval_shape(reset_batch, reset_key[:chunk], params)
-    fresh = jax.tree.map(lambda x: jnp.zeros((n, *x.shape[1:]), x.dtype), shapes)
-    order = jnp.argsort(~done, stable=True)  # finished envs first
-    n_done = jnp.sum(done.astype(jnp.int32))
-
-    def more(carry):
-        return carry[0] * chunk < n_done
-
-    def reset_next_chunk(carry):
-        k, fresh = carry
-        # the last chunk may start earlier so it stays inside the batch: it then resets
-        # some envs again (the same bits) and some unfinished ones (never picked)
-        first = jnp.minimum(k * chunk, n - chunk)
-        rows = jax.lax.dynamic_slice_in_dim(order, first, chunk)
-        new = reset_batch(reset_key[rows], params)
-        fresh = jax.tree.map(lambda f, x: f.at[rows].set(x), fresh, new)
-        return k + 1, fresh
-
-    _, fresh = jax.lax.while_loop(more, reset_next_chunk, (jnp.zeros((), jnp.int32), fresh))
-    return fresh
+    shapes = jax.eval_shape(world.reset, reset_key[0], params)
+    fresh = jax.tree.map(lambda x: jnp.zeros((n, *x.shape), x.dtype), shapes)
+    return redo_in_chunks(fresh, lambda key: world.reset(key, params), (reset_key,), done, chunk)
 
 
 def batched_autoreset_step(

@@ -44,6 +44,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from .core import gather_chunk, redo_in_chunks
+
 F32 = jnp.float32
 
 # Box2D 2.3 settings (b2Settings.h) that this world never changes.
@@ -943,38 +945,6 @@ def _sequential_sweeps(static, vel, w, impulse, motor_impulse, jc, max_motor, cc
     return _carry_out(bodies, jimp, motor, ni, ti)
 
 
-def _redo_in_chunks(out, redo, args, mask, chunk):
-    """`out` ([B, ...] leaves) with the rows where `mask` [B] replaced by `redo`'s, which
-    is computed on the masked rows only, gathered `chunk` at a time in a while loop.
-
-    redo(*args) -> a tree like `out`, for one env (it is vmapped over a chunk); args'
-    leaves have the batch axis first. A batch pays for `redo` in proportion to the
-    masked rows, not to B."""
-    size = mask.shape[0]
-    chunk = max(1, min(int(chunk), size))
-    order = jnp.argsort(~mask, stable=True)  # the masked rows first, in row order
-    n_masked = jnp.sum(mask.astype(jnp.int32))
-
-    def more(state):
-        return state[0] * chunk < n_masked
-
-    def next_chunk(state):
-        k, out = state
-        # the last chunk may start earlier so it stays inside the batch; `take` keeps
-        # the unmasked rows it then covers as they were
-        first = jnp.minimum(k * chunk, size - chunk)
-        rows = jax.lax.dynamic_slice_in_dim(order, first, chunk)
-        take = (first + jnp.arange(chunk)) < n_masked
-        new = jax.vmap(redo)(*jax.tree.map(lambda x: x[rows], args))
-
-        def merge(n, o):
-            return o.at[rows].set(jnp.where(take.reshape((-1,) + (1,) * (n.ndim - 1)), n, o[rows]))
-
-        return k + 1, jax.tree.map(merge, new, out)
-
-    return jax.lax.while_loop(more, next_chunk, (jnp.zeros((), jnp.int32), out))[1]
-
-
 def _broadcast_unbatched(axis_size, in_batched, args):
     """A custom_vmap rule's args with every unbatched leaf given the batch axis."""
     return jax.tree.map(
@@ -984,10 +954,22 @@ def _broadcast_unbatched(axis_size, in_batched, args):
     )
 
 
-def _contact_chunk(batch: int) -> int:
-    """Envs per gathered chunk: a sixteenth of the batch, at least 16 (narrower chunks
-    pay the same per-call cost for less work, and 1-2 envs compile to other code)."""
-    return max(16, batch // 16)
+def _gathering_solver(single, first, full, needs_full, chunk=gather_chunk):
+    """A function that is `single` for one env and, under vmap, runs `first` on every
+    env and `full` only on the envs where `needs_full(args, first's result)`, gathered
+    `chunk(batch)` at a time (`redo_in_chunks`). first and full return the same tree."""
+    from jax.custom_batching import custom_vmap
+
+    solve = custom_vmap(single)
+
+    @solve.def_vmap
+    def _rule(axis_size, in_batched, *args):
+        args = _broadcast_unbatched(axis_size, in_batched, args)
+        out = jax.vmap(first)(*args)
+        out = redo_in_chunks(out, full, args, needs_full(args, out), chunk(axis_size))
+        return out, jax.tree.map(lambda _: True, out)
+
+    return solve
 
 
 @functools.cache
@@ -998,10 +980,8 @@ def _contact_compacted_solver(static):
     masked to 0 and added as exact zeros), so for an env whose slots are all empty the
     full sweeps are the joint-only sweeps, to the bit. Under vmap every env takes the
     joint-only sweeps (a third of a full sweep's arithmetic) and the envs with contact
-    points are gathered, `_contact_chunk` at a time, and swept in full. For one env:
-    a conditional."""
-    from jax.custom_batching import custom_vmap
-
+    points are gathered (`gather_chunk`) and swept in full. For one env: a
+    conditional."""
     block, n_joint_only, n_full, _, unroll = static
     air_static = (block, n_joint_only + n_full, 0, True, unroll)
 
@@ -1016,19 +996,10 @@ def _contact_compacted_solver(static):
     def touching(cc):
         return jnp.any(cc["count"] > 0)
 
-    @custom_vmap
-    def solve(*args):
+    def single(*args):
         return jax.lax.cond(touching(args[6]), full, air, *args)
 
-    @solve.def_vmap
-    def _rule(axis_size, in_batched, *args):
-        args = _broadcast_unbatched(axis_size, in_batched, args)
-        out = jax.vmap(air)(*args)
-        mask = jax.vmap(touching)(args[6])
-        out = _redo_in_chunks(out, full, args, mask, _contact_chunk(axis_size))
-        return out, jax.tree.map(lambda _: True, out)
-
-    return solve
+    return _gathering_solver(single, air, full, lambda args, _: jax.vmap(touching)(args[6]))
 
 
 # ------------------------------------------------------- the sweeps in closed form
@@ -1161,29 +1132,23 @@ def _affine_solver(static):
 
     For one env: the closed form where it holds, else the sequential sweeps (a
     conditional). For a batch (vmap): the closed form for every env, then the envs
-    where it does not hold gathered, `chunk` at a time, and swept sequentially, so a
-    batch pays for the sequential sweeps only in proportion to those envs."""
-    from jax.custom_batching import custom_vmap
+    where it does not hold gathered, an eighth of the batch (at least 64) at a time,
+    and swept sequentially, so a batch pays for the sequential sweeps only in
+    proportion to those envs. Returns (sweeps' result, ok)."""
 
     def fast(*args):
         return _affine_velocity_sweeps(static, *args)
 
-    def slow(*args):
-        return _sequential_sweeps(static, *args)
+    def slow(*args):  # ok stays False where the sequential sweeps were taken
+        return _sequential_sweeps(static, *args), jnp.zeros((), bool)
 
-    @custom_vmap
-    def solve(*args):
+    def single(*args):
         out, ok = fast(*args)
-        return jax.lax.cond(ok, lambda: out, lambda: slow(*args)), ok
+        return jax.lax.cond(ok, lambda: out, lambda: slow(*args)[0]), ok
 
-    @solve.def_vmap
-    def _rule(axis_size, in_batched, *args):
-        args = _broadcast_unbatched(axis_size, in_batched, args)
-        out, ok = jax.vmap(fast)(*args)
-        out = _redo_in_chunks(out, slow, args, ~ok, min(axis_size, max(64, axis_size // 8)))
-        return (out, ok), jax.tree.map(lambda _: True, (out, ok))
-
-    return solve
+    return _gathering_solver(
+        single, fast, slow, lambda _, out: ~out[1], lambda b: min(b, max(64, b // 8))
+    )
 
 
 # Position iterations on scalars, for the same reason as the velocity sweeps.
@@ -1354,9 +1319,8 @@ def _compacted_position_solver(n):
     the ground made every env of the batch run up to n passes of joints and contacts.
     Here every env first runs at most `POSITION_FIRST_PASSES` passes of its joints alone
     (an empty contact slot moves nothing, to the bit); the envs with contact points, and
-    those not solved by then, are gathered `_contact_chunk` at a time and run Box2D's
-    passes from the start. For one env: `_position_iterations` itself."""
-    from jax.custom_batching import custom_vmap
+    those not solved by then, are gathered (`gather_chunk`) and run Box2D's passes from
+    the start. For one env: `_position_iterations` itself."""
 
     def full(com, ang, jp, mans, ma, ia, mb, ib):
         return _position_iterations(com, ang, jp, mans, ma, ia, mb, ib, n)
@@ -1367,19 +1331,10 @@ def _compacted_position_solver(n):
     def touching(mans):
         return jnp.any(jnp.stack([man["count"] > 0 for leg in mans for man in leg]))
 
-    @custom_vmap
-    def solve(*args):
-        return full(*args)
+    def needs_full(args, out):
+        return jax.vmap(touching)(args[3]) | ~out[2]
 
-    @solve.def_vmap
-    def _rule(axis_size, in_batched, *args):
-        args = _broadcast_unbatched(axis_size, in_batched, args)
-        out = jax.vmap(joints_first)(*args)
-        redo = jax.vmap(touching)(args[3]) | ~out[2]
-        out = _redo_in_chunks(out, full, args, redo, _contact_chunk(axis_size))
-        return out, jax.tree.map(lambda _: True, out)
-
-    return solve
+    return _gathering_solver(full, joints_first, full, needs_full)
 
 
 # ----------------------------------------------------------------------------- the step
