@@ -84,6 +84,8 @@ def machine() -> dict[str, Any]:
     import jax
     import numpy as np
 
+    import rsajax  # noqa: F401  (its XLA:CPU flags, rsajax/xla_cpu.py, before JAX starts)
+
     device = jax.devices()[0]
     return {
         "date_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
@@ -102,6 +104,8 @@ def machine() -> dict[str, Any]:
         # with a persistent cache, a program compiled by an earlier run loads instead of
         # compiling: its compile_s is then the load time
         "compilation_cache_dir": jax.config.jax_compilation_cache_dir or None,
+        # rsajax sets XLA:CPU flags on import (rsajax/xla_cpu.py); they change CPU speed
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
 
 
