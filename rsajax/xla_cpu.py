@@ -9,8 +9,8 @@ into one kernel instead. With the threshold at `SMALL_LOOP_BYTES` the solver's l
 small batches become such kernels, while the update's loops (a minibatch of network
 weights, gradients and Adam moments moves several MB) stay thunk by thunk, where the
 matrix products use both cores. Measured on the 2-core AMD EPYC host, 2026-12-18: the
-lander world at 32 envs 1.47x, lunar training at 32 x 1024 1.59x; at 4096 envs the
-world is unchanged (docs/performance.md).
+lander world at 32 envs 1.54x, lunar training at 32 x 1024 1.59x; at 4096 envs the
+world runs 0.93-1.01x (docs/performance.md).
 
 A hoisted loop is emitted by XLA's older emitter, which cannot emit XLA's YNNPACK
 reduction fusions ("UNIMPLEMENTED: Fusion kind not implemented on CPU" when such a
