@@ -67,7 +67,8 @@ PROBE = textwrap.dedent(
 
 
 def _probe(**env):
-    environ = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    # the probe starts from no XLA_FLAGS and no opt-out, whatever this process was given
+    environ = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", xla_cpu.OPT_OUT)}
     environ.update(env, JAX_PLATFORMS="cpu")
     out = subprocess.run(
         [sys.executable, "-c", PROBE], env=environ, capture_output=True, text=True, timeout=300
