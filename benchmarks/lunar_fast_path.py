@@ -35,11 +35,9 @@ def make_count(pilot, n_episodes: int, params, world=lunar.LUNAR_LANDER):
     max_steps = int(params.max_steps)
 
     def fly(key):
-        k_reset, k_pilot, k_loop = jax.random.split(key, 3)
-        states = jax.vmap(world.reset, in_axes=(0, None))(
-            jax.random.split(k_reset, n_episodes), params
+        states, pstate, k_loop = lunar_fidelity.start_episodes(
+            key, pilot, n_episodes, params, world
         )
-        pstate = pilot.init(k_pilot, n_episodes)
         finished = jnp.zeros((n_episodes,), bool)
         zero = jnp.zeros((), jnp.float32)
 

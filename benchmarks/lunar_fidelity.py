@@ -71,6 +71,13 @@ def hold_finished(finished, new, old):
     )
 
 
+def start_episodes(key, pilot, n_episodes: int, params, world=lunar.LUNAR_LANDER):
+    """(states [n], pilot state, the key left for the episode loop) for n fresh episodes."""
+    k_reset, k_pilot, k_loop = jax.random.split(key, 3)
+    states = jax.vmap(world.reset, in_axes=(0, None))(jax.random.split(k_reset, n_episodes), params)
+    return states, pilot.init(k_pilot, n_episodes), k_loop
+
+
 def make_fly(pilot, copilot_params, n_episodes, params, world=lunar.LUNAR_LANDER):
     """A jitted function key -> per-episode (success, crash, timeout, return, length)."""
     from rsajax.models import copilot as copilot_mod
@@ -78,11 +85,7 @@ def make_fly(pilot, copilot_params, n_episodes, params, world=lunar.LUNAR_LANDER
     max_steps = int(params.max_steps)
 
     def fly(key):
-        k_reset, k_pilot, k_loop = jax.random.split(key, 3)
-        states = jax.vmap(world.reset, in_axes=(0, None))(
-            jax.random.split(k_reset, n_episodes), params
-        )
-        pstate = pilot.init(k_pilot, n_episodes)
+        states, pstate, k_loop = start_episodes(key, pilot, n_episodes, params, world)
         zeros = jnp.zeros((n_episodes,), jnp.float32)
         carry0 = (states, pstate, jnp.zeros((n_episodes,), bool), zeros, zeros, zeros, zeros,
                   zeros, k_loop)  # fmt: skip

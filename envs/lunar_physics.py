@@ -1146,9 +1146,7 @@ def _affine_solver(static):
         out, ok = fast(*args)
         return jax.lax.cond(ok, lambda: out, lambda: slow(*args)[0]), ok
 
-    return _gathering_solver(
-        single, fast, slow, lambda _, out: ~out[1], lambda b: min(b, max(64, b // 8))
-    )
+    return _gathering_solver(single, fast, slow, lambda _, out: ~out[1], lambda b: max(64, b // 8))
 
 
 # Position iterations on scalars, for the same reason as the velocity sweeps.

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import os
 import shlex
+import sys
 import warnings
 
 SMALL_LOOP_BYTES = 1_000_000
@@ -69,10 +70,12 @@ def defaults_for(xla_flags: str, opt_out: str | None = None) -> str:
 
 
 def _backend_started() -> bool:
-    try:
-        from jax._src import xla_bridge
-    except ImportError:  # no jax: nothing has started
+    # jax not imported yet: nothing has started, and importing it here would only slow
+    # down rsajax's own import
+    if "jax" not in sys.modules:
         return False
+    from jax._src import xla_bridge
+
     started = getattr(xla_bridge, "backends_are_initialized", None)
     return bool(started()) if started is not None else False
 
