@@ -1,8 +1,11 @@
 """The original execution model against this project's, on the same machine in the same run.
 
 Theirs (the paper's way of running, rebuilt here): `--n-envs` gymnasium Box2D
-`LunarLanderContinuous-v3` envs stepped one after the other in a Python loop; every
-step the three networks run in torch on the CPU on the batch of envs:
+`LunarLanderContinuous-v3` envs stepped one after the other in a Python loop
+(`--theirs-envs loop`), or each in its own worker process as the paper's code ran them
+(`subproc`: gymnasium's AsyncVectorEnv, a worker process per env resetting in the same
+step, as the `SubprocVecEnv` of the paper's `dl` library did); every step the three networks run
+in torch on the CPU on the batch of envs:
   - the pilot, the TD3 expert's `TanhPolicy` 9 -> 256 -> 256 -> 2 (the release's weights
     when ../shared/rsa_release is there, else a random init; the same weights on both
     sides), made noisy as the preset's surrogate (p_noise);
@@ -20,17 +23,21 @@ at the same env count, rollout length, minibatch size and epochs, plus any extra
 counts in `--ours-n-envs`.
 
 Reported: rollout steps/s and training steps/s (batch / (rollout + update) seconds)
-of both, medians of `--repeats`, and the ratios ours / theirs. Without torch
+of both, medians of `--repeats`, and the ratios ours / theirs. With several
+`--theirs-envs` the ratios are taken against the fastest of them by training steps/s
+(`theirs` in the JSON; each one is in `theirs_variants`). Without torch
 (`pip install -e .[bench]`) the networks of the rollout run in numpy and the update
 is not measured.
 
     python benchmarks/bench_original_pipeline.py --json original.json
     python benchmarks/bench_original_pipeline.py --rollout-steps 64 --ours-n-envs 32,1024
+    python benchmarks/bench_original_pipeline.py --theirs-envs loop,subproc
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import statistics
 import sys
@@ -177,17 +184,31 @@ def engine_powers(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 class Original:
     """The Python-loop pipeline: gymnasium envs, per-step networks, torch PPO update."""
 
-    def __init__(self, config, pilot_tree, backend: str):
+    def __init__(self, config, pilot_tree, backend: str, envs: str = "loop"):
         import gymnasium as gym
 
         from rsajax.envs import lunar
 
         self.cfg = config
         self.n = config.env.n_envs
-        self.envs = [gym.make(GYM_ID) for _ in range(self.n)]
         self.obs = np.zeros((self.n, lunar.OBSERVATION_SIZE), np.float32)
-        for i, env in enumerate(self.envs):
-            self.obs[i, :GYM_OBS] = env.reset(seed=config.seed + i)[0]
+        seeds = [config.seed + i for i in range(self.n)]
+        self.vector = None
+        if envs == "subproc":
+            # forkserver, not the paper's fork: this process already runs JAX's threads,
+            # which a forked child must not inherit; the workers are the same
+            self.vector = gym.vector.AsyncVectorEnv(
+                [functools.partial(gym.make, GYM_ID)] * self.n,
+                context="forkserver",
+                autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+            )
+            self.obs[:, :GYM_OBS] = self.vector.reset(seed=seeds)[0]
+        elif envs == "loop":
+            self.envs = [gym.make(GYM_ID) for _ in range(self.n)]
+            for i, env in enumerate(self.envs):
+                self.obs[i, :GYM_OBS] = env.reset(seed=seeds[i])[0]
+        else:
+            raise ValueError(f"theirs' envs: 'loop' or 'subproc', got {envs!r}")
         self.mean = np.asarray(lunar.OBS_MEAN, np.float32)
         self.scale = np.maximum(np.asarray(lunar.OBS_STD, np.float32), 0.01)
         goal = set(int(i) for i in lunar.GOAL_OBS_INDICES)
@@ -244,17 +265,7 @@ class Original:
             m_app, s_app = engine_powers(applied)
             m_pil, s_pil = engine_powers(pilot_a)
             fuel = np.minimum(0.0, 0.3 * (m_app - m_pil) + 0.03 * (s_app - s_pil))
-            truncated_envs = []
-            for i, env in enumerate(self.envs):
-                o, r, term, trunc, _ = env.step(applied[i])
-                buf["reward"][t, i] = r + fuel[i]
-                buf["terminated"][t, i] = term
-                buf["truncated"][t, i] = trunc and not term
-                self.obs[i, :GYM_OBS] = o
-                if trunc and not term:
-                    truncated_envs.append(i)
-                if term or trunc:
-                    self.obs[i, :GYM_OBS] = env.reset()[0]
+            truncated_envs = self._step_envs(t, applied, fuel, buf)
             if truncated_envs:  # bootstrap value of the cut episodes' last obs
                 # (the last obs itself was overwritten by the reset; its cost is the same)
                 sel = inp[truncated_envs]
@@ -268,6 +279,33 @@ class Original:
         buf["last_value"] = self._forward(last_in.astype(np.float32))[2]
         buf["inp"], buf["raw"] = t_obs, raws
         return buf
+
+    def _step_envs(self, t: int, applied, fuel, buf) -> list[int]:
+        """Step every env once (resetting the finished ones), write step t's rewards and
+        ends into `buf`; returns the envs cut by the time limit."""
+        if self.vector is not None:  # the workers step in parallel and reset in place
+            o, r, term, trunc, _ = self.vector.step(applied)
+            buf["reward"][t] = r + fuel
+            buf["terminated"][t] = term
+            buf["truncated"][t] = trunc & ~term
+            self.obs[:, :GYM_OBS] = o
+            return [int(i) for i in np.flatnonzero(trunc & ~term)]
+        truncated_envs = []
+        for i, env in enumerate(self.envs):
+            o, r, term, trunc, _ = env.step(applied[i])
+            buf["reward"][t, i] = r + fuel[i]
+            buf["terminated"][t, i] = term
+            buf["truncated"][t, i] = trunc and not term
+            self.obs[i, :GYM_OBS] = o
+            if trunc and not term:
+                truncated_envs.append(i)
+            if term or trunc:
+                self.obs[i, :GYM_OBS] = env.reset()[0]
+        return truncated_envs
+
+    def close(self) -> None:
+        if self.vector is not None:
+            self.vector.close()
 
     def _pilot(self, x):
         nets = self.nets
@@ -360,8 +398,15 @@ def _flat(nets, x):
     return mean, log_std, nets.value_forward(x)
 
 
-def measure_original(config, pilot_tree, backend: str, repeats: int) -> dict:
-    orig = Original(config, pilot_tree, backend)
+def measure_original(config, pilot_tree, backend: str, repeats: int, envs: str = "loop") -> dict:
+    orig = Original(config, pilot_tree, backend, envs)
+    try:
+        return _measure(orig, config, backend, repeats, envs)
+    finally:
+        orig.close()
+
+
+def _measure(orig, config, backend: str, repeats: int, envs: str) -> dict:
     steps = config.ppo.rollout_steps
     # warm-up: first calls of the torch kernels, autograd and Adam's state
     warm = orig.rollout(min(steps, -(-config.ppo.minibatch_size // config.env.n_envs)))
@@ -381,6 +426,7 @@ def measure_original(config, pilot_tree, backend: str, repeats: int) -> dict:
     u_med = statistics.median(update_t) if update_t else None
     out = {
         "backend": backend,
+        "envs": envs,
         "n_envs": config.env.n_envs,
         "rollout_steps": steps,
         "minibatch_size": config.ppo.minibatch_size,
@@ -416,6 +462,11 @@ def main(argv=None) -> int:
     # against other processes (here 5.5x slower rollout, 18x slower update with 2 threads
     # at load 10). The original model gets its faster setting; 0 = torch's default.
     ap.add_argument("--torch-threads", type=int, default=1, help="0: torch's default")
+    ap.add_argument(
+        "--theirs-envs",
+        default="loop",
+        help="comma-separated: loop (one process), subproc (one worker process per env)",
+    )
     ap.add_argument("--release", default=str(RELEASE))
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -441,6 +492,7 @@ def main(argv=None) -> int:
     tree, source = pilot_params(Path(args.release))
     meta = dict(config=args.config, overrides=overrides, pilot_weights=source)
     meta["repeats"] = args.repeats
+    variants: list[dict] = []
     try:
         import Box2D  # noqa: F401
         import gymnasium  # noqa: F401
@@ -448,13 +500,20 @@ def main(argv=None) -> int:
         theirs = {"unavailable": f"{exc}; theirs not measured on this machine"}
         print(f"theirs not measured: {exc}", file=sys.stderr)
     else:
-        theirs = measure_original(config, tree, backend, args.repeats)
-        print(
-            f"  theirs ({backend}) {n_envs} envs: rollout {theirs['rollout_steps_per_s']:,.0f} "
-            f"steps/s, train {theirs['train_steps_per_s'] or float('nan'):,.0f} steps/s",
-            file=sys.stderr,
-            flush=True,
-        )
+        for envs in [e.strip() for e in args.theirs_envs.split(",") if e.strip()]:
+            variant = measure_original(config, tree, backend, args.repeats, envs)
+            variants.append(variant)
+            print(
+                f"  theirs ({backend}, envs {envs}) {n_envs} envs: rollout "
+                f"{variant['rollout_steps_per_s']:,.0f} steps/s, train "
+                f"{variant['train_steps_per_s'] or float('nan'):,.0f} steps/s",
+                file=sys.stderr,
+                flush=True,
+            )
+        # the reference is the fastest of them: ours is never compared with a slow one
+        speed = "train_steps_per_s" if backend == "torch" else "rollout_steps_per_s"
+        theirs = max(variants, key=lambda v: v[speed])
+    meta["theirs_variants"] = variants
     ours: list[dict] = []
     benchlib.write_json(args.json, "original_pipeline", m, False, theirs=theirs, ours=ours, **meta)
     t_roll = theirs.get("rollout_steps_per_s")
@@ -485,16 +544,19 @@ def main(argv=None) -> int:
                 flush=True,
             )
     nan = float("nan")
+    where = {"loop": "Python loop", "subproc": "a worker process per env"}
     rows = [
         (
-            "theirs: gymnasium + " + backend + ", Python loop",
+            f"theirs: gymnasium + {backend}, {where[v['envs']]}"
+            + (" (the reference)" if v is theirs and len(variants) > 1 else ""),
             n_envs,
-            t_roll or nan,
-            t_train or nan,
-            1.0,
-            1.0,
+            v["rollout_steps_per_s"],
+            v["train_steps_per_s"] or nan,
+            v["rollout_steps_per_s"] / t_roll,
+            (v["train_steps_per_s"] or nan) / (t_train or nan),
         )
-    ]
+        for v in variants
+    ] or [("theirs: not measured", n_envs, nan, nan, nan, nan)]
     for o in ours:
         rows.append(
             (

@@ -207,6 +207,23 @@ def test_original_pipeline_theirs_only(tmp_path):
     assert payload["ours"] == []
 
 
+def test_original_pipeline_subprocess_envs(tmp_path):
+    """The paper's own execution model (a worker process per env) is measured beside the
+    Python loop, and the ratios are taken against the faster of the two."""
+    pytest.importorskip("torch")
+    pytest.importorskip("gymnasium")
+    args = ["--no-ours", "--n-envs", "2", "--rollout-steps", "16", "--repeats", "1"]
+    payload = run_script(
+        "bench_original_pipeline", args + ["--theirs-envs", "loop,subproc"], tmp_path
+    )
+    variants = payload["theirs_variants"]
+    assert [v["envs"] for v in variants] == ["loop", "subproc"]
+    for v in variants:
+        assert v["n_envs"] == 2 and positive(v["train_steps_per_s"])
+    fastest = max(v["train_steps_per_s"] for v in variants)
+    assert payload["theirs"]["train_steps_per_s"] == fastest
+
+
 @pytest.mark.slow
 def test_original_pipeline_with_ours(tmp_path):
     pytest.importorskip("torch")
