@@ -12,7 +12,8 @@ In one run, on one device:
    gradient) and of the whole compiled chunk (which may count a scan's body once);
 3. the measured rate of a float32 matmul shaped like the update's layers
    ([minibatch, hidden] @ [hidden, hidden]) and of a large one ([1024]^3), each a
-   chain of `--matmul-chain` products in one jitted loop so dispatch does not count;
+   chain of `--matmul-chain` dependent products in one jitted program, so dispatch
+   does not count;
    achieved fraction = FLOPs per step * steps/s / matmul rate (the median call's, and
    the fastest call's, which is what the hardware does when a shared CPU lets it).
    XLA's count for the whole chunk is recorded too, but it counts a scan's body once
@@ -174,7 +175,12 @@ def matmul_rate(m: int, k: int, n: int, chain: int, repeats: int) -> dict:
     w, _ = jnp.linalg.qr(jax.random.normal(jax.random.PRNGKey(1), (k, n), jnp.float32))
 
     def run(x, w):
-        return jax.lax.fori_loop(0, chain, lambda _, y: y @ w, x)
+        # straight-line products, not a loop: XLA:CPU would compile a loop this small as
+        # one kernel with naive dot loops (rsajax.xla_cpu), which the update's
+        # minibatch loop, moving MBs, never is (measured: 1.7 GFLOP/s that way)
+        for _ in range(chain):
+            x = x @ w
+        return x
 
     compiled = jax.jit(run).lower(x, w).compile()
     benchlib.block(compiled(x, w))
