@@ -470,6 +470,10 @@ def main(argv=None) -> int:
     ap.add_argument("--release", default=str(RELEASE))
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
+    theirs_envs = [e.strip() for e in args.theirs_envs.split(",") if e.strip()]
+    unknown = sorted(set(theirs_envs) - {"loop", "subproc"})
+    if unknown or not theirs_envs:
+        ap.error(f"--theirs-envs: loop and/or subproc, got {args.theirs_envs!r}")
     from rsajax import config as config_lib
     from rsajax.pilots import surrogates as pilots
 
@@ -500,7 +504,7 @@ def main(argv=None) -> int:
         theirs = {"unavailable": f"{exc}; theirs not measured on this machine"}
         print(f"theirs not measured: {exc}", file=sys.stderr)
     else:
-        for envs in [e.strip() for e in args.theirs_envs.split(",") if e.strip()]:
+        for envs in theirs_envs:
             variant = measure_original(config, tree, backend, args.repeats, envs)
             variants.append(variant)
             print(
