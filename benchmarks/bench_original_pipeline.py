@@ -182,7 +182,8 @@ def engine_powers(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 class Original:
-    """The Python-loop pipeline: gymnasium envs, per-step networks, torch PPO update."""
+    """The original pipeline: gymnasium envs (in a Python loop, or a worker process
+    each), per-step networks, torch PPO update."""
 
     def __init__(self, config, pilot_tree, backend: str, envs: str = "loop"):
         import gymnasium as gym
