@@ -4,8 +4,8 @@ Theirs (the paper's way of running, rebuilt here): `--n-envs` gymnasium Box2D
 `LunarLanderContinuous-v3` envs stepped one after the other in a Python loop
 (`--theirs-envs loop`), or each in its own worker process as the paper's code ran them
 (`subproc`: gymnasium's AsyncVectorEnv, a worker process per env resetting in the same
-step, as the `SubprocVecEnv` of the paper's `dl` library did); every step the three networks run
-in torch on the CPU on the batch of envs:
+step, as the `SubprocVecEnv` of the paper's `dl` library did); every step the three
+networks run in torch on the CPU on the batch of envs:
   - the pilot, the TD3 expert's `TanhPolicy` 9 -> 256 -> 256 -> 2 (the release's weights
     when ../shared/rsa_release is there, else a random init; the same weights on both
     sides), made noisy as the preset's surrogate (p_noise);
@@ -52,6 +52,8 @@ import numpy as np
 GYM_ID = "LunarLanderContinuous-v3"
 GYM_OBS = 8  # gymnasium's observation: the lander's first 8 values (pad at x = 0)
 RELEASE = benchlib.REPO_ROOT.parent / "shared" / "rsa_release"
+# theirs' ways of stepping the envs (`--theirs-envs`), with their labels in the table
+THEIRS_ENVS = {"loop": "Python loop", "subproc": "a worker process per env"}
 
 
 # ----------------------------------------------------------------------------- weights
@@ -209,7 +211,7 @@ class Original:
             for i, env in enumerate(self.envs):
                 self.obs[i, :GYM_OBS] = env.reset(seed=seeds[i])[0]
         else:
-            raise ValueError(f"theirs' envs: 'loop' or 'subproc', got {envs!r}")
+            raise ValueError(f"theirs' envs: one of {sorted(THEIRS_ENVS)}, got {envs!r}")
         self.mean = np.asarray(lunar.OBS_MEAN, np.float32)
         self.scale = np.maximum(np.asarray(lunar.OBS_STD, np.float32), 0.01)
         goal = set(int(i) for i in lunar.GOAL_OBS_INDICES)
@@ -286,11 +288,12 @@ class Original:
         ends into `buf`; returns the envs cut by the time limit."""
         if self.vector is not None:  # the workers step in parallel and reset in place
             o, r, term, trunc, _ = self.vector.step(applied)
+            cut = trunc & ~term
             buf["reward"][t] = r + fuel
             buf["terminated"][t] = term
-            buf["truncated"][t] = trunc & ~term
+            buf["truncated"][t] = cut
             self.obs[:, :GYM_OBS] = o
-            return [int(i) for i in np.flatnonzero(trunc & ~term)]
+            return [int(i) for i in np.flatnonzero(cut)]
         truncated_envs = []
         for i, env in enumerate(self.envs):
             o, r, term, trunc, _ = env.step(applied[i])
@@ -472,9 +475,8 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     theirs_envs = [e.strip() for e in args.theirs_envs.split(",") if e.strip()]
-    unknown = sorted(set(theirs_envs) - {"loop", "subproc"})
-    if unknown or not theirs_envs:
-        ap.error(f"--theirs-envs: loop and/or subproc, got {args.theirs_envs!r}")
+    if not theirs_envs or set(theirs_envs) - set(THEIRS_ENVS):
+        ap.error(f"--theirs-envs: some of {sorted(THEIRS_ENVS)}, got {args.theirs_envs!r}")
     from rsajax import config as config_lib
     from rsajax.pilots import surrogates as pilots
 
@@ -549,10 +551,9 @@ def main(argv=None) -> int:
                 flush=True,
             )
     nan = float("nan")
-    where = {"loop": "Python loop", "subproc": "a worker process per env"}
     rows = [
         (
-            f"theirs: gymnasium + {backend}, {where[v['envs']]}"
+            f"theirs: gymnasium + {backend}, {THEIRS_ENVS[v['envs']]}"
             + (" (the reference)" if v is theirs and len(variants) > 1 else ""),
             n_envs,
             v["rollout_steps_per_s"],
