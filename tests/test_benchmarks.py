@@ -307,6 +307,7 @@ def test_plot_reads_ceiling_rows(tmp_path):
         bench_plot.main([str(world), "--out", str(tmp_path / "x.png"), "--ceiling-fraction"])
 
 
+@pytest.mark.slow  # two trainer programs compiled in a subprocess: ~27 s with a cold cache
 def test_ceiling_holds_the_batch_with_transitions(tmp_path):
     """--transitions gives each env count the rollout length that keeps the update's
     batch fixed; --skip-rollout leaves the rollout-alone rows out rather than faking them;

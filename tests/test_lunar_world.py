@@ -288,6 +288,9 @@ def test_autoreset_draws_fresh_episodes():
     assert not np.array_equal(np.asarray(s1.info["rng"]), np.asarray(s2.info["rng"]))
 
 
+# slow: two programs of 14 world steps compiled (~35 s warm, more with a cold cache); the
+# default suite's replay and autoreset tests run the chunked resets, this one their bits
+@pytest.mark.slow
 def test_resetting_only_the_finished_landers_gives_the_same_bits():
     """`batched_autoreset_step` resetting the finished envs 3 at a time gives the bits of
     resetting the whole batch: each lander's reset depends on its own key only, and
@@ -319,6 +322,7 @@ def test_resetting_only_the_finished_landers_gives_the_same_bits():
     assert max(ends) > 3 and sum(ends) > max(ends)  # a step with several chunks, and more
 
 
+@pytest.mark.slow  # ~30 s of compiling, for an opt-in solver (closed_form_sweeps)
 def test_the_closed_form_flag_is_a_leaf_only_where_the_closed_form_runs():
     """The default world's state keeps the leaves it had before `closed_form_sweeps`
     existed, so training checkpoints written then still restore (their env states are
@@ -337,6 +341,9 @@ def test_the_closed_form_flag_is_a_leaf_only_where_the_closed_form_runs():
     assert len(jax.tree.leaves(fresh.pipeline_state.memory)) == 12  # SolverMemory's 12 arrays
 
 
+# slow: the full and the compacted solver compiled apart (~45 s warm); the default suite's
+# replay, free-flight and gymnasium tests fly the compacted solver against Box2D's outcomes
+@pytest.mark.slow
 def test_compacted_contact_sweeps_match_the_full_sweeps():
     """`compact_contacts` (the default): from the same states, one step gives the full
     solver's bits for every env in flight (their positions are solved within the first
