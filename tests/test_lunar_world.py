@@ -289,7 +289,7 @@ def test_autoreset_draws_fresh_episodes():
 
 
 # slow: two programs of 14 world steps compiled (~35 s warm, more with a cold cache); the
-# default suite's replay and autoreset tests run the chunked resets, this one their bits
+# default suite's trainer tests step through the chunked resets, this one checks their bits
 @pytest.mark.slow
 def test_resetting_only_the_finished_landers_gives_the_same_bits():
     """`batched_autoreset_step` resetting the finished envs 3 at a time gives the bits of
