@@ -287,25 +287,19 @@ class Original:
         """Step every env once (resetting the finished ones), write step t's rewards and
         ends into `buf`; returns the envs cut by the time limit."""
         if self.vector is not None:  # the workers step in parallel and reset in place
-            o, r, term, trunc, _ = self.vector.step(applied)
-            cut = trunc & ~term
-            buf["reward"][t] = r + fuel
-            buf["terminated"][t] = term
-            buf["truncated"][t] = cut
-            self.obs[:, :GYM_OBS] = o
-            return [int(i) for i in np.flatnonzero(cut)]
-        truncated_envs = []
-        for i, env in enumerate(self.envs):
-            o, r, term, trunc, _ = env.step(applied[i])
-            buf["reward"][t, i] = r + fuel[i]
-            buf["terminated"][t, i] = term
-            buf["truncated"][t, i] = trunc and not term
-            self.obs[i, :GYM_OBS] = o
-            if trunc and not term:
-                truncated_envs.append(i)
-            if term or trunc:
-                self.obs[i, :GYM_OBS] = env.reset()[0]
-        return truncated_envs
+            obs, reward, term, trunc, _ = self.vector.step(applied)
+        else:
+            steps = [env.step(a) for env, a in zip(self.envs, applied, strict=True)]
+            obs = np.stack([s[0] for s in steps])
+            reward, term, trunc = (np.array([s[k] for s in steps]) for k in (1, 2, 3))
+            for i in np.flatnonzero(term | trunc):
+                obs[i] = self.envs[i].reset()[0]
+        cut = trunc & ~term
+        buf["reward"][t] = reward + fuel
+        buf["terminated"][t] = term
+        buf["truncated"][t] = cut
+        self.obs[:, :GYM_OBS] = obs
+        return [int(i) for i in np.flatnonzero(cut)]
 
     def close(self) -> None:
         if self.vector is not None:
