@@ -131,14 +131,19 @@ def _alone() -> ocp.options.MultiprocessingOptions:
 
 def _manager(ckpt_dir: Path, keep: int | None = None) -> ocp.CheckpointManager:
     """orbax's manager of a checkpoints folder, for this process alone. With `keep` it
-    writes (creating the folder, keeping the newest `keep`, clearing the temp folders
+    writes (creating the folder first, keeping the newest `keep`, clearing the temp folders
     of killed saves); without, it only reads."""
     alone = _alone()
+    if keep is not None:
+        # the folder is made here, not by orbax: orbax-checkpoint 0.11.20 and older
+        # refuse create=True together with active_processes ("Please create the root
+        # directory yourself"), so a writer built that way dies at its first save
+        ckpt_dir.mkdir(parents=True, exist_ok=True)
     options = ocp.CheckpointManagerOptions(
         max_to_keep=keep,
         step_prefix=PREFIX.rstrip("_"),
         step_format_fixed_length=8,
-        create=keep is not None,
+        create=False,
         # a reader never saves; not read_only, whose warnings would reach the console
         cleanup_tmp_directories=keep is not None,
         enable_async_checkpointing=False,
