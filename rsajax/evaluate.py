@@ -53,6 +53,7 @@ from rsajax.evaluation.sources import (
     pilot_key,
     world_family,
 )
+from rsajax.io import compile_cache
 
 __all__ = ["main"]
 
@@ -127,8 +128,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--video-every", type=int, default=2, help="GIF: keep every k-th step")
     p.add_argument(
         "--compile-cache",
-        default=str(Path.home() / ".cache" / "rsajax" / "jax"),
-        help="JAX persistent compilation cache folder ('' to disable)",
+        default=str(compile_cache.DEFAULT_BASE),
+        help="JAX persistent compilation cache: this host's subfolder of this folder is "
+        "used ('' to disable)",
     )
     return p
 
@@ -380,14 +382,13 @@ def run_matrix(args: argparse.Namespace) -> dict:
     return payload
 
 
-def _enable_compile_cache(folder: str | None) -> None:
-    """JAX's persistent compilation cache: a second run of the same evaluation skips the
-    world's long compile (minutes for the lunar solver on a small CPU)."""
-    if not folder:
+def _enable_compile_cache(base: str | None) -> None:
+    """JAX's persistent compilation cache in this host's folder under `base`
+    (rsajax.io.compile_cache): a second run of the same evaluation skips the world's long
+    compile (minutes for the lunar solver on a small CPU)."""
+    if not base:
         return
-    Path(folder).mkdir(parents=True, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", str(folder))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 5.0)
+    compile_cache.enable(base, min_compile_secs=5.0)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

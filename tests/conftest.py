@@ -5,7 +5,7 @@ compile the same computation (one env's step, a vmapped rollout). JAX's persiste
 compilation cache lets every test after the first reuse it, within a run and across
 runs on the same machine; its key covers the computation, the jax version and the
 flags, so a hit is always the same program. RSAJAX_TEST_JAX_CACHE moves it (or set it
-to an empty string to turn it off).
+to an empty string to turn it off); the folder used is this host's subfolder of it.
 """
 
 from __future__ import annotations
@@ -15,13 +15,15 @@ from pathlib import Path
 
 import jax
 
+from rsajax.io import compile_cache
+
 _cache = os.environ.get(
     "RSAJAX_TEST_JAX_CACHE", str(Path.home() / ".cache" / "rsajax" / "jax-test-cache")
 )
 if _cache:
-    Path(_cache).mkdir(parents=True, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", _cache)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    # this host's folder under it (rsajax.io.compile_cache), so a home folder shared by
+    # several hosts never hands one processor's compiled code to another
+    compile_cache.enable(_cache, min_compile_secs=1.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 # CI runs the property tests on a fixed, derandomised set of examples, so a submission's

@@ -30,6 +30,7 @@ import numpy as np
 from rsajax import envs
 from rsajax.evaluation.sources import load_copilot_source
 from rsajax.human import input as rinput
+from rsajax.io import compile_cache
 from rsajax.models import shared_control
 from rsajax.pilots import bc
 
@@ -76,13 +77,10 @@ def load_copilot_spec(spec: str | None, world_name: str):
 
 
 def enable_compile_cache() -> None:
-    """Keep compiled steps on disk (~/.cache/rsajax/jax, or $JAX_COMPILATION_CACHE_DIR) so
-    the second session starts without recompiling the world (minutes on a busy CPU)."""
-
-    folder = os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(
-        Path("~/.cache/rsajax/jax").expanduser()
-    )
-    jax.config.update("jax_compilation_cache_dir", folder)
+    """Keep compiled steps on disk (this host's folder under ~/.cache/rsajax/jax, or under
+    $JAX_COMPILATION_CACHE_DIR; rsajax.io.compile_cache) so the second session starts
+    without recompiling the world (minutes on a busy CPU)."""
+    compile_cache.enable(os.environ.get("JAX_COMPILATION_CACHE_DIR") or None)
 
 
 class Stepper:
