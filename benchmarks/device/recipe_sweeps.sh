@@ -10,6 +10,8 @@
 #   hover64:  configs/hover_lunar_shape.yaml        (6 runs, 512 x 64)
 #   hover128: configs/hover_lunar_shape.yaml        (6 runs, 256 x 128)
 #             (issue 33's hover factors: docs/results.md, "The hover")
+#   fast:     configs/fast_lunar_table1.yaml        (9 runs, 100M steps each: Table I's rows
+#             from one fast recipe)
 # each run with the paper's update (32768 transitions, 4 epochs of 128 minibatches of
 # 256) collected as 2048 envs x 16 steps, unless SHAPE below names another. Run from the repository root through `device`,
 # carrying .gpu (the release's lunar models in .gpu/rsa_release):
@@ -51,13 +53,15 @@ declare -A SWEEP=([table1]=configs/paper/sweep_lunar_table1.yaml
                   [hover16]=configs/hover_lunar.yaml
                   [hover16_sync]=configs/hover_lunar_shape.yaml
                   [hover64]=configs/hover_lunar_shape.yaml
-                  [hover128]=configs/hover_lunar_shape.yaml)
+                  [hover128]=configs/hover_lunar_shape.yaml
+                  [fast]=configs/fast_lunar_table1.yaml)
 # 3052 and 1232 updates of 32768 steps: whole chunks of 28, so no second compile
 STEPS_HOVER=${STEPS_HOVER:-40370176}
 declare -A STEPS=([table1]="${STEPS_TABLE1:-100007936}" [ablation]="${STEPS_ABLATION:-40370176}"
                   [recipe]="${STEPS_RECIPE:-100007936}" [wide]="${STEPS_WIDE:-100663296}"
                   [hover16]="$STEPS_HOVER" [hover16_sync]="$STEPS_HOVER"
-                  [hover64]="$STEPS_HOVER" [hover128]="$STEPS_HOVER")
+                  [hover64]="$STEPS_HOVER" [hover128]="$STEPS_HOVER"
+                  [fast]="${STEPS_FAST:-100007936}")
 NAMES=${NAMES:-recipe}
 prepare() {  # $1 name: resume flag on stdout
     local run="runs/$1"
