@@ -14,6 +14,9 @@ variants:
   - {preset: paper/lunar_noisy.yaml, name: noisy}
   # per-env draws: every env its own coin each step (the same marginal process per env)
   - {preset: paper/lunar_noisy.yaml, name: noisy_perenv, set: [pilot.shared_draws=false]}
+  # the multiplier's learning rate a tenth of the paper's: lambda winds up ten times more
+  # slowly while J is below d, so the residual penalty keeps its weight for longer
+  - {preset: paper/lunar_noisy.yaml, name: noisy_lambda_lr1e-4, set: [lagrange.lr=1.0e-4]}
   # the imitation row with per-env draws: each env its own person, switched alone
   - preset: paper/lunar_imitation.yaml
     name: imitation_perenv

@@ -5,7 +5,7 @@
 #   ablation: configs/ablation_lunar_noisy.yaml     (33 runs, 40.4M steps each)
 #   wide:     configs/sweep_lunar_wide.yaml         (4 runs, 100.7M steps each, at the wide
 #             shape its header gives through ENVS, ROLL, CHUNK, UNROLL and EXTRA)
-#   hover16:  configs/hover_lunar.yaml              (9 runs, 40.4M steps each, 2048 x 16)
+#   hover16:  configs/hover_lunar.yaml              (12 runs, 40.4M steps each, 2048 x 16)
 #   hover16_sync: configs/hover_lunar_shape.yaml    (6 runs, 2048 x 16, env.stagger_start off)
 #   hover64:  configs/hover_lunar_shape.yaml        (6 runs, 512 x 64)
 #   hover128: configs/hover_lunar_shape.yaml        (6 runs, 256 x 128)
