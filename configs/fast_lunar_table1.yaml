@@ -11,3 +11,9 @@ variants:
   - {preset: paper/lunar_laggy.yaml, name: fast_laggy, set: [ppo.gamma=0.999]}
   - {preset: paper/lunar_noisy.yaml, name: fast_noisy, set: [ppo.gamma=0.999]}
   - {preset: paper/lunar_imitation.yaml, name: fast_imitation, set: [ppo.gamma=0.999]}
+  # item 5: the imitation copilot trained on three of the six people (bc0-bc2), to be
+  # flown by the other three (imitation:bc3+bc4+bc5 in eval_many.py)
+  - preset: paper/lunar_imitation.yaml
+    name: fast_imitation_bc012
+    set: [ppo.gamma=0.999, "pilot.bc_models=[bc0, bc1, bc2]"]
+    seeds: [0]
