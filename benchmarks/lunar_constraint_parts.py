@@ -1,7 +1,7 @@
 """What a lunar copilot's constraint return is made of, per pilot-copilot pair.
 
     python benchmarks/lunar_constraint_parts.py --episodes 300 \\
-        noisy=none noisy=release noisy=models/copilots/lunar_noisy.npz
+        noisy=none noisy=release noisy=models/copilots/lunar_fast_noisy.npz
 
 Flies each PILOT=COPILOT pair (pilot: expert, laggy, noisy, imitation on the paper's
 release; copilot: none, release, a model file or a run folder, as `rsajax.evaluate`

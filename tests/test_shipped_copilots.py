@@ -82,14 +82,16 @@ def test_drone_imitation_copilot_meets_both_drone_targets(tmp_path):
 
 
 @pytest.mark.slow
-def test_lunar_laggy_copilot_helps_the_laggy_pilot_as_the_papers_does(tmp_path):
-    """docs/results.md: with the laggy pilot 0.603 success / 0.344 crash on 1000 episodes
-    (paper 0.552 / 0.397), where the pilot alone gives 0.413 / 0.555. On 200 fresh
-    episodes the copilot must beat the pilot alone significantly: a copilot no better
-    than no copilot fails (crash at the 0.1% level, success at 1%); the shipped one
-    fails by chance with probability about 0.1% each."""
+def test_lunar_paper_laggy_copilot_helps_the_laggy_pilot_as_the_papers_does(tmp_path):
+    """docs/results.md: the paper-exact laggy preset (seed 0, 100M steps at 2048 x 16)
+    with the laggy pilot 0.607 success / 0.346 crash on 1000 episodes (paper 0.552 /
+    0.397), where the pilot alone gives 0.401 / 0.569 (0.413 / 0.555 on seed 0). On 200
+    fresh episodes the copilot must beat the pilot alone significantly: a copilot no
+    better than no copilot fails (crash at the 0.1% level, success at 1%); the shipped
+    one fails by chance with probability about 0.1% each."""
     n = 200
-    laggy, successes, crashes = _lunar_counts(tmp_path, "lunar_laggy.npz", "laggy", n)
+    name = "lunar_paper_laggy_2048x16.npz"
+    laggy, successes, crashes = _lunar_counts(tmp_path, name, "laggy", n)
     assert p_at_least(successes, n, 0.413) < 1e-2, laggy
     assert p_at_most(crashes, n, 0.555) < 1e-3, laggy
 
@@ -104,6 +106,9 @@ def test_lunar_laggy_copilot_helps_the_laggy_pilot_as_the_papers_does(tmp_path):
         "lunar_noisy_gamma999.npz",
         # its best-feasible copilot (69.6M): 0.819 / 0.078 (seed 0), 0.846 / 0.072 (seed 1)
         "lunar_noisy_gamma999_best.npz",
+        # the fast recipe (the main job's, seed 0, 100M at 2048 x 16 on an H200): 0.828 /
+        # 0.073 (evaluation seed 2026)
+        "lunar_fast_noisy.npz",
     ],
 )
 def test_lunar_noisy_gamma999_copilot_meets_the_noisy_pilot_targets(tmp_path, name):
@@ -117,3 +122,15 @@ def test_lunar_noisy_gamma999_copilot_meets_the_noisy_pilot_targets(tmp_path, na
     noisy, successes, crashes = _lunar_counts(tmp_path, name, "noisy", n)
     assert p_at_most(successes, n, 0.75) > 1e-3, noisy
     assert p_at_least(crashes, n, 0.08) > 1e-3, noisy
+
+
+@pytest.mark.slow
+def test_lunar_fast_noisy_copilot_meets_the_laggy_pilot_targets(tmp_path):
+    """docs/results.md: the fast recipe's noisy copilot with the laggy pilot 0.830 success /
+    0.068 crash on 1000 episodes (paper 0.828 / 0.073), against the targets of >= 0.75 /
+    <= 0.12 (the laggy pilot alone: 0.401 / 0.569). Tested as the noisy-pilot targets
+    above, at the 0.1% level on 200 fresh episodes."""
+    n = 200
+    laggy, successes, crashes = _lunar_counts(tmp_path, "lunar_fast_noisy.npz", "laggy", n)
+    assert p_at_most(successes, n, 0.75) > 1e-3, laggy
+    assert p_at_least(crashes, n, 0.12) > 1e-3, laggy

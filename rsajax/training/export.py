@@ -10,7 +10,7 @@ env steps, the multiplier and the code version. `rsajax.train` writes
 (the latest by default), e.g. one copied back from a GPU machine.
 
     python -m rsajax.export runs/lunar_noisy                      # -> runs/lunar_noisy/copilot.npz
-    python -m rsajax.export runs/lunar_noisy --out models/copilots/lunar_noisy.npz
+    python -m rsajax.export runs/lunar_noisy --out my_copilot.npz
     python -m rsajax.export runs/lunar_3x3      # a sweep: RUN/<run>/copilot.npz for each run
 """
 
