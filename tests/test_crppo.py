@@ -402,3 +402,18 @@ def test_solver_unroll_trains_the_same_copilot():
     )
     for a, b in zip(_leaves(unrolled.copilot), _leaves(rolled.copilot), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_timeout_rate_counts_the_time_limit_ends():
+    # the affine world ends an episode by a crash or by its time limit alone, so of the
+    # episodes that end in an update, the crash and time-limit rates add up to 1; with
+    # staggered starts some envs reach their limit within the first updates
+    trainer = crppo.make_trainer(tiny("env.stagger_start=true", "env.n_envs=16"))
+    state = trainer.init(jax.random.PRNGKey(7))
+    _, metrics = trainer.run_chunk(state, 5)
+    episodes = np.asarray(metrics["episodes"])
+    crash, timeout = np.asarray(metrics["crash_rate"]), np.asarray(metrics["timeout_rate"])
+    ended = episodes > 0
+    assert ended.any() and np.any(timeout[ended] > 0)
+    np.testing.assert_allclose(crash[ended] + timeout[ended], 1.0, atol=1e-6)
+    assert np.all(timeout[~ended] == 0)

@@ -471,6 +471,9 @@ def update(spec: TrainSpec, ts: TrainState, _=None):
         ),
         success_rate=per_episode(traj.success),
         crash_rate=per_episode(traj.crash),
+        # time-limit ends: in the goal-agnostic worlds, where nothing succeeds, the one
+        # way to tell a hover (the time limit) from a landing (coming to rest)
+        timeout_rate=per_episode(traj.truncated),
         residual_norm=jnp.mean(traj.residual_norm),
         **{"lambda": current_lambda(spec, ts)},
         lr=lr,

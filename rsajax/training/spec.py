@@ -121,6 +121,7 @@ METRIC_NAMES = (
     "constraint_margin",
     "success_rate",
     "crash_rate",
+    "timeout_rate",
     "residual_norm",
     "lambda",
     "lr",
