@@ -53,13 +53,15 @@ def _runs_of(root: Path) -> list[Path]:
     return sorted(p for p in root.iterdir() if (p / "metrics.jsonl").is_file())
 
 
-def arm_and_seed(run: Path, prefix: str) -> tuple[str, int]:
-    """('2048x16/noisy', 0) for a sweep's noisy_s0 under prefix '2048x16'; a run folder of
-    its own is its prefix's arm, seed 0."""
+def arm_and_seed(run: Path, prefix: str, alone: bool) -> tuple[str, int]:
+    """('2048x16/noisy', 0) for a sweep's noisy_s0 under prefix '2048x16'; a run folder
+    given by itself (`alone`) is the arm `prefix`, its seed from a '_s<seed>' ending
+    (else 0)."""
     match = re.fullmatch(r"(.+)_s(\d+)", run.name)
-    if (run / "metrics.jsonl").is_file() and run.name == prefix or not match:
-        return prefix, 0
-    return f"{prefix}/{match.group(1)}", int(match.group(2))
+    seed = int(match.group(2)) if match else 0
+    if alone or not match:
+        return prefix, seed
+    return f"{prefix}/{match.group(1)}", seed
 
 
 def threshold_of(run: Path) -> float | None:
@@ -109,8 +111,9 @@ def collect(roots: list[str], labels: dict[str, str], width: float) -> dict[str,
     arms: dict[str, dict] = {}
     for root in map(Path, roots):
         prefix = labels.get(root.name, root.name)
+        alone = (root / "metrics.jsonl").is_file()
         for run in _runs_of(root):
-            arm, seed = arm_and_seed(run, prefix)
+            arm, seed = arm_and_seed(run, prefix, alone)
             rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x]
             entry = arms.setdefault(arm, {"seeds": {}, "d": threshold_of(run)})
             entry["seeds"][seed] = windows(rows, width)
@@ -171,7 +174,7 @@ def at_marks(entry: dict, marks: list[float], width: float) -> list[dict]:
     return out
 
 
-def plot(arms: dict[str, dict], path: Path) -> None:
+def plot(arms: dict[str, dict], path: Path, xmax: float | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -197,6 +200,11 @@ def plot(arms: dict[str, dict], path: Path) -> None:
         ax.set_title(TITLES[m])
         ax.grid(alpha=0.3)
         ax.set_xlabel("env steps (millions)")
+        if xmax:
+            ax.set_xlim(0, xmax / 1e6)
+        if not any(math.isfinite(w[m]) for e in arms.values() for v in e["seeds"].values()
+                   for w in v):  # fmt: skip
+            ax.text(0.5, 0.5, "not in these runs' logs", ha="center", transform=ax.transAxes)
     handles, labels = axes[0][0].get_legend_handles_labels()
     axes[1][2].axis("off")
     axes[1][2].legend(handles, labels, fontsize=8, loc="center")
@@ -223,6 +231,7 @@ def main(argv=None) -> int:
     ap.add_argument("--label", action="append", default=[], metavar="FOLDER=LABEL")
     ap.add_argument("--window", type=float, default=1e6, help="env steps per window")
     ap.add_argument("--at", default="10,20,30,40", help="marks in millions of env steps")
+    ap.add_argument("--xmax", type=float, default=None, help="figure: env steps shown")
     args = ap.parse_args(argv)
     labels = dict(item.split("=", 1) for item in args.label)
     arms = collect(args.runs, labels, args.window)
@@ -234,7 +243,7 @@ def main(argv=None) -> int:
         return 2
     marks = [float(x) * 1e6 for x in args.at.split(",")]
     out = Path(args.out)
-    plot(arms, out.with_suffix(".png"))
+    plot(arms, out.with_suffix(".png"), args.xmax)
     header = "| arm | seeds | " + " | ".join(
         f"{m / 1e6:g}M: timeout / crash / J / lambda / \\|a_r\\|" for m in marks
     )
