@@ -262,7 +262,7 @@ def test_part_runs_splits_every_nth_run_and_refuses_bad_counts():
         ("configs/hover_lunar.yaml", 12),
         ("configs/hover_lunar_shape.yaml", 6),
         ("configs/hover_lunar_paper_shape.yaml", 3),
-        ("configs/fast_lunar_table1.yaml", 10),
+        ("configs/fast_lunar_table1.yaml", 8),
     ],
 )
 def test_the_gpu_sweeps_load_with_the_runs_their_headers_name(path, n_runs):

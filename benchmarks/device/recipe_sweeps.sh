@@ -10,7 +10,7 @@
 #   hover64:  configs/hover_lunar_shape.yaml        (6 runs, 512 x 64)
 #   hover128: configs/hover_lunar_shape.yaml        (6 runs, 256 x 128)
 #             (issue 33's hover factors: docs/results.md, "The hover")
-#   fast:     configs/fast_lunar_table1.yaml        (10 runs, 100M steps each: Table I's rows
+#   fast:     configs/fast_lunar_table1.yaml        (8 runs, 100M steps each: Table I's rows
 #             from one fast recipe, and the unseen-people copilot)
 # each run with the paper's update (32768 transitions, 4 epochs of 128 minibatches of
 # 256) collected as 2048 envs x 16 steps, unless SHAPE below names another. Run from the repository root through `device`,
