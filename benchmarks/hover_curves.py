@@ -53,11 +53,14 @@ def _runs_of(root: Path) -> list[Path]:
     return sorted(p for p in root.iterdir() if (p / "metrics.jsonl").is_file())
 
 
-def arm_and_seed(run: Path, prefix: str, alone: bool) -> tuple[str, int]:
-    """('2048x16/noisy', 0) for a sweep's noisy_s0 under prefix '2048x16'; a run folder
-    given by itself (`alone`) is the arm `prefix`, its seed from a '_s<seed>' ending
-    (else 0)."""
-    match = re.fullmatch(r"(.+)_s(\d+)", run.name)
+_SEEDED = re.compile(r"(.+)_s(\d+)")  # a sweep's run name: <arm>_s<seed>
+
+
+def arm_and_seed(name: str, prefix: str, alone: bool = False) -> tuple[str, int]:
+    """('2048x16/noisy', 0) for a sweep's run noisy_s0 under prefix '2048x16'; a run
+    folder given by itself (`alone`) is the arm `prefix`, its seed from a '_s<seed>'
+    ending (else 0)."""
+    match = _SEEDED.fullmatch(name)
     seed = int(match.group(2)) if match else 0
     if alone or not match:
         return prefix, seed
@@ -113,7 +116,7 @@ def collect(roots: list[str], labels: dict[str, str], width: float) -> dict[str,
         prefix = labels.get(root.name, root.name)
         alone = (root / "metrics.jsonl").is_file()
         for run in _runs_of(root):
-            arm, seed = arm_and_seed(run, prefix, alone)
+            arm, seed = arm_and_seed(run.name, prefix, alone)
             rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x]
             entry = arms.setdefault(arm, {"seeds": {}, "d": threshold_of(run)})
             entry["seeds"][seed] = windows(rows, width)
@@ -138,18 +141,14 @@ def progress_windows(text: str) -> dict[str, list[dict]]:
     return runs
 
 
-def collect_progress(logs: list[str], arms: dict[str, dict], only: str | None) -> None:
-    """Add the runs of progress logs (FILE or FILE=LABEL) to `arms`; `only`: a regular
-    expression the arm's name must match."""
+def collect_progress(logs: list[str], arms: dict[str, dict]) -> None:
+    """Add the runs of progress logs (FILE or FILE=LABEL) to `arms`."""
     for item in logs:
         path, _, label = item.partition("=")
         label = label or Path(path).parent.name
         for run, series in progress_windows(Path(path).read_text()).items():
-            name, seed = re.fullmatch(r"(.+)_s(\d+)", run).groups()
-            arm = f"{label}/{name}"
-            if only and not re.search(only, arm):
-                continue
-            arms.setdefault(arm, {"seeds": {}, "d": None})["seeds"][int(seed)] = series
+            arm, seed = arm_and_seed(run, label)
+            arms.setdefault(arm, {"seeds": {}, "d": None})["seeds"][seed] = series
 
 
 def at_marks(entry: dict, marks: list[float], width: float) -> list[dict]:
@@ -235,9 +234,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     labels = dict(item.split("=", 1) for item in args.label)
     arms = collect(args.runs, labels, args.window)
+    collect_progress(args.progress_log, arms)
     if args.only:
         arms = {k: v for k, v in arms.items() if re.search(args.only, k)}
-    collect_progress(args.progress_log, arms, args.only)
     if not arms:
         print("error: no runs in --runs or --progress-log", file=sys.stderr)
         return 2
