@@ -17,6 +17,11 @@ import jax
 
 from rsajax.io import compile_cache
 
+# pygame's SDL turns SIGINT and SIGTERM into a window-quit event once it is initialised, so a
+# test session that opened a window would ignore `timeout`'s SIGTERM (and end the window
+# test it lands in after one frame); with this hint the signals keep their default effect.
+os.environ.setdefault("SDL_NO_SIGNAL_HANDLERS", "1")
+
 _cache = os.environ.get(
     "RSAJAX_TEST_JAX_CACHE", str(Path.home() / ".cache" / "rsajax" / "jax-test-cache")
 )

@@ -225,6 +225,7 @@ def test_original_pipeline_subprocess_envs(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.long  # ~160 s warm: the benchmark script end to end; CI's time goes elsewhere
 def test_original_pipeline_with_ours(tmp_path):
     pytest.importorskip("torch")
     args = ["--n-envs", "2", "--rollout-steps", "128", "--repeats", "1"]
@@ -377,6 +378,7 @@ def test_lunar_constraint_parts_discounts_by_hand():
 
 
 @pytest.mark.slow
+@pytest.mark.long  # ~160 s warm: the benchmark script end to end
 def test_lunar_constraint_parts_adds_up(tmp_path):
     out = tmp_path / "parts.json"
     done = subprocess.run(

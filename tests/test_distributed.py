@@ -107,6 +107,7 @@ def test_two_processes_train_as_one_and_only_process_0_writes(tmp_path):
         }
 
 
+@pytest.mark.long  # ~145 s warm; the two-process run itself stays in CI
 def test_a_dead_process_is_named_and_the_checkpoint_resumes(tmp_path, capsys):
     run = tmp_path / "run"
     total = 64 * 3000  # long enough to kill a process in the middle

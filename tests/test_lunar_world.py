@@ -323,6 +323,7 @@ def test_resetting_only_the_finished_landers_gives_the_same_bits():
 
 
 @pytest.mark.slow  # ~30 s of compiling, for an opt-in solver (closed_form_sweeps)
+@pytest.mark.long  # ~100 s warm, an opt-in solver
 def test_the_closed_form_flag_is_a_leaf_only_where_the_closed_form_runs():
     """The default world's state keeps the leaves it had before `closed_form_sweeps`
     existed, so training checkpoints written then still restore (their env states are
@@ -344,6 +345,7 @@ def test_the_closed_form_flag_is_a_leaf_only_where_the_closed_form_runs():
 # slow: the full and the compacted solver compiled apart (~45 s warm); the default suite's
 # replay, free-flight and gymnasium tests fly the compacted solver against Box2D's outcomes
 @pytest.mark.slow
+@pytest.mark.long  # ~130 s warm; the replay and gym tests guard the compacted solver in CI
 def test_compacted_contact_sweeps_match_the_full_sweeps():
     """`compact_contacts` (the default): from the same states, one step gives the full
     solver's bits for every env in flight (their positions are solved within the first

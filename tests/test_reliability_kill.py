@@ -210,6 +210,7 @@ def test_sigkill_after_checkpoints_twice_then_resume(tmp_path, jax_cache, refere
     assert names == ["update_00000006", "update_00000008"]
 
 
+@pytest.mark.long  # ~95 s warm; the other kill tests stay in CI
 def test_sigkill_during_checkpoint_write(tmp_path, jax_cache, reference):
     run_dir = tmp_path / "run"
     ckpt_dir = run_dir / "checkpoints"

@@ -189,6 +189,7 @@ def _metric_lines(path: Path) -> list[dict]:
 
 
 @pytest.mark.slow  # two subprocesses, each compiling its own two-run program
+@pytest.mark.long  # ~105 s warm; test_distributed's two-process run stays in CI
 def test_a_sweep_split_over_two_processes_gives_each_run_its_one_process_result(tmp_path):
     """Four runs over two processes (`--process-index I --process-count 2`, run at the same
     time, writing one sweep folder): each run's every metric line equals the one-process
