@@ -441,8 +441,9 @@ def _parse_scalar(text: str) -> Any:
     return text if value is None else value
 
 
-def apply_overrides(data: dict, overrides: list[str]) -> dict:
-    """Apply `key.sub=value` strings to nested plain data (a new dict is returned)."""
+def apply_overrides(data: dict, overrides: list[str], root: type | None = None) -> dict:
+    """Apply `key.sub=value` strings to nested plain data (a new dict is returned); keys are
+    checked against the dataclass `root` (default TrainConfig)."""
     data = json.loads(json.dumps(data))  # deep copy of plain data
     for item in overrides:
         if "=" not in item:
@@ -451,7 +452,7 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
         key = key.strip()
         parts = key.split(".")
         node = data
-        cls = TrainConfig
+        cls = TrainConfig if root is None else root
         for depth, part in enumerate(parts):
             names = {f.name: f for f in dataclasses.fields(cls)}
             if part not in names:

@@ -95,7 +95,19 @@ def build_parser() -> argparse.ArgumentParser:
         "--copilot",
         default="none",
         help="none | release (the paper's imitation copilot) | a released .pt | a project "
-        "copilot .npz | a training run folder",
+        "copilot .npz (residual, diffusion or IDA: read from its header) | a training run folder",
+    )
+    p.add_argument(
+        "--copilot-gamma",
+        type=float,
+        default=None,
+        help="diffusion / IDA copilot: the forward-diffusion ratio in [0, 1] (default the file's)",
+    )
+    p.add_argument(
+        "--ida-goals",
+        type=int,
+        default=None,
+        help="IDA copilot: this many candidate goals, evenly over the pads (default the file's)",
     )
     p.add_argument("--deterministic-copilot", action="store_true", help="use the residual mean")
     p.add_argument("--episodes", type=int, default=1000)
@@ -163,6 +175,12 @@ def _validate_args(args: argparse.Namespace) -> None:
             raise EvaluationError(f"--copilot-run {item!r}: expected laggy|noisy|imitation=PATH")
         if not Path(path).exists():
             raise EvaluationError(f"--copilot-run {item!r}: {path} does not exist")
+    if args.copilot_gamma is not None and not 0.0 <= args.copilot_gamma <= 1.0:
+        raise EvaluationError(f"--copilot-gamma must be in [0, 1], got {args.copilot_gamma}")
+    if args.ida_goals is not None and args.ida_goals < 1:
+        raise EvaluationError(f"--ida-goals must be >= 1, got {args.ida_goals}")
+    if (args.copilot_gamma is not None or args.ida_goals is not None) and args.matrix:
+        raise EvaluationError("--copilot-gamma / --ida-goals apply to a single --copilot")
     for column in _names(args.pilots) or ():
         if column not in PILOT_KINDS:
             raise EvaluationError(f"--pilots: unknown pilot kind {column!r}")
@@ -212,7 +230,13 @@ def run_single(args: argparse.Namespace) -> dict:
     world, params = make(args.env)
     family = world_family(args.env)
     pilot = _pilot_from_args(args)
-    copilot = load_copilot_source(args.copilot, args.env, release_dir=args.release)
+    copilot = load_copilot_source(
+        args.copilot,
+        args.env,
+        release_dir=args.release,
+        gamma=args.copilot_gamma,
+        n_goals=args.ida_goals,
+    )
     check_pair(world, params, pilot, copilot)
     # With figures the pilot also flies without the copilot; a union makes both runs
     # share one compile.

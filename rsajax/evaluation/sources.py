@@ -19,6 +19,7 @@ from rsajax.evaluation.rollout import Copilot, EvaluationError, SourcedPilot
 from rsajax.io.model_files import ModelFileError, load_model
 from rsajax.io.torch_pickle import CheckpointError
 from rsajax.models import copilot as cp
+from rsajax.models import diffusion, ida
 from rsajax.pilots import factory as pilot_factory
 from rsajax.training.run_folder import BEST_COPILOT_FILE, COPILOT_FILE
 
@@ -129,15 +130,27 @@ def _named(pilot: Any, name: str, source: str) -> SourcedPilot:
     return SourcedPilot(pilot.params, pilot.init, pilot.act, name, source)
 
 
+COPILOT_KINDS = ("copilot", diffusion.KIND, ida.KIND)
+
+
 def load_copilot_source(
-    source: str | Path | None, world_name: str, *, release_dir: str | Path = DEFAULT_RELEASE
+    source: str | Path | None,
+    world_name: str,
+    *,
+    release_dir: str | Path = DEFAULT_RELEASE,
+    gamma: float | None = None,
+    n_goals: int | None = None,
 ) -> Copilot | None:
     """A copilot from 'none', 'release' (the paper's imitation copilot of this world's
-    family), a released `.pt`, a project model file (.npz, kind copilot) or a training
-    run folder (its newest exported copilot or checkpoint).
+    family), a released `.pt`, a project model file (.npz) or a training run folder (its
+    newest exported copilot or checkpoint).
 
-    Refuses, naming the file, a copilot trained for another world (observation or action
-    size mismatch) before anything is compiled.
+    A model file's header names its kind: "copilot" (the residual copilot),
+    "diffusion_copilot" (rsajax.models.diffusion) or "ida_copilot" (rsajax.models.ida).
+    `gamma` replaces a diffusion or IDA copilot's forward-diffusion ratio and `n_goals` an
+    IDA copilot's candidate goals (evenly over the pads); for a residual copilot either is
+    an error. Refuses, naming the file, a copilot trained for another world (observation
+    or action size mismatch) before anything is compiled.
     """
     if source is None or str(source) == "none":
         return None
@@ -151,6 +164,14 @@ def load_copilot_source(
     if path.is_dir() and not (path / "ckpts").is_dir() and _looks_like_run(path):
         return _copilot_from_run(path, world_name)
     path = _model_file(path, "copilot")
+    kind = _copilot_kind(path)
+    if kind != "copilot":
+        return _sampling_copilot(path, kind, world_name, gamma, n_goals)
+    if gamma is not None or n_goals is not None:
+        raise EvaluationError(
+            f"{path}: a residual copilot has no gamma or candidate goals "
+            "(--copilot-gamma / --ida-goals are for diffusion and IDA copilots)"
+        )
     try:
         if path.suffix == ".pt":
             params, lambda_param = cp.load_released(path, family)
@@ -165,6 +186,68 @@ def load_copilot_source(
         raise _load_error(path, error) from error
     _check_copilot_layout(params, world_name, path)
     return Copilot(params=params, act=cp.copilot_act, name=name, source=str(path))
+
+
+def _copilot_kind(path: Path) -> str:
+    """The kind a copilot file holds: "copilot" for released .pt files, else its header's."""
+    if path.suffix != ".npz":
+        return "copilot"
+    try:
+        header, _ = load_model(path)
+    except ModelFileError as error:
+        raise EvaluationError(str(error)) from error
+    kind = header.get("kind")
+    if kind not in COPILOT_KINDS:
+        raise EvaluationError(
+            f"{path}: holds a {kind!r} model, not a copilot (kinds: {', '.join(COPILOT_KINDS)})"
+        )
+    return kind
+
+
+def _sampling_copilot(
+    path: Path, kind: str, world_name: str, gamma: float | None, n_goals: int | None
+) -> Copilot:
+    """A diffusion or IDA copilot file as the evaluator drives it."""
+    family = world_family(world_name)
+    try:
+        header, trees = load_model(path, kind)
+        model = (diffusion.from_trees if kind == diffusion.KIND else ida.from_trees)(
+            header, trees, str(path)
+        )
+        inner = model if kind == diffusion.KIND else model.diffusion
+        if gamma is not None:
+            diffusion.forward_steps(gamma, inner.n_steps)  # raises outside [0, 1]
+            inner = inner.replace(gamma=float(gamma))
+        if kind == ida.KIND:
+            goals = model.goals
+            if n_goals is not None:
+                goals = jnp.asarray(ida.candidate_goals(n_goals))
+            model = model.replace(diffusion=inner, goals=goals)
+        elif n_goals is not None:
+            raise EvaluationError(f"{path}: --ida-goals is for IDA copilots; this is diffusion")
+        else:
+            model = inner
+    except (ModelFileError, ValueError) as error:
+        if isinstance(error, EvaluationError):
+            raise
+        raise _load_error(path, error) from error
+    if inner.family != family:
+        raise EvaluationError(
+            f"{path}: a {inner.family} copilot cannot fly {world_name} (a {family} world)"
+        )
+    world, _ = make(world_name)
+    if int(world.action_size) != inner.action_size:
+        raise EvaluationError(
+            f"{path}: copilot action size {inner.action_size}, {world_name} has "
+            f"{int(world.action_size)}: trained for another world?"
+        )
+    if kind == diffusion.KIND:
+        name = f"{path.stem} (diffusion, gamma {inner.gamma:g})"
+        act = diffusion.diffusion_act
+    else:
+        name = f"{path.stem} (IDA, gamma {inner.gamma:g}, {int(model.goals.shape[0])} goals)"
+        act = ida.ida_act
+    return Copilot(params=model, act=act, name=name, source=str(path))
 
 
 def _looks_like_run(path: Path) -> bool:

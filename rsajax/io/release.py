@@ -21,6 +21,7 @@ __all__ = [
     "load_lunar_expert",
     "load_drone_expert",
     "load_copilot",
+    "load_lunar_expert_q",
     "bc_pilot_params_from_state_dict",
     "lunar_expert_params_from_state_dict",
     "actor_critic_params_from_state_dict",
@@ -232,6 +233,38 @@ def load_lunar_expert(path: str | os.PathLike) -> dict:
     path = Path(path)
     state = _policy_state(path, "lunar_expert", _TD3_NAMES, "pi")
     return lunar_expert_params_from_state_dict(state, EXPERT_LAYOUTS["lunar"][0], str(path))
+
+
+def lunar_q_params_from_state_dict(state: dict, in_size: int = 11, where: str = "?") -> dict:
+    """TD3 critic (``base.fc1``, ``base.fc2``, ``base.qvalue``) -> params of
+    ``QNet(hidden=(256, 256))`` on concat(9 normalised values, action[2])."""
+    fc1, _, h1 = _dense(state, "base.fc1", in_size, None, where)
+    fc2, _, h2 = _dense(state, "base.fc2", h1, None, where)
+    qvalue, _, _ = _dense(state, "base.qvalue", h2, 1, where)
+    return {"params": {"fc1": fc1, "fc2": fc2, "qvalue": qvalue}}
+
+
+_Q_NAMES = {"fc1": "base.fc1", "fc2": "base.fc2", "qvalue": "base.qvalue"}
+
+
+def load_lunar_expert_q(path: str | os.PathLike) -> dict[str, dict]:
+    """The TD3 lunar expert's twin critics (release keys ``qf1``, ``qf2``; or the ``q1``,
+    ``q2`` trees of an rsajax ``ida_copilot`` file) -> ``{"q1": params, "q2": params}`` for
+    ``QNet``; each reads concat(the expert's 9 normalised values, action[2]): the pad's x
+    (index 8) is among its inputs, which is what lets IDA ask it about other goals."""
+    path = Path(path)
+    where = str(path)
+    if _is_model_file(path):
+        _, trees = _model_file(path, "ida_copilot")
+        states = {
+            name: _flax_to_state_dict(trees.get(name), _Q_NAMES, where) for name in ("q1", "q2")
+        }
+    else:
+        ckpt = read_checkpoint(path)
+        states = {"q1": _sub_state(ckpt, "qf1", where), "q2": _sub_state(ckpt, "qf2", where)}
+    return {
+        name: lunar_q_params_from_state_dict(state, 11, where) for name, state in states.items()
+    }
 
 
 def _load_actor_critic(path: Path, kind: str, in_size: int, action_size: int) -> tuple:

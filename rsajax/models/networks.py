@@ -22,6 +22,7 @@ __all__ = [
     "GaussianPolicy",
     "ValueNet",
     "TanhPolicy",
+    "QNet",
     "gaussian_sample",
     "gaussian_log_prob",
     "gaussian_entropy",
@@ -100,6 +101,21 @@ class TanhPolicy(nn.Module):
         h = nn.relu(_dense(self.hidden[0], "fc1")(x))
         h = nn.relu(_dense(self.hidden[1], "fc2")(h))
         return jnp.tanh(_dense(self.action_size, "linear")(h))
+
+
+class QNet(nn.Module):
+    """TD3 critic ``x[..., in] -> q[...]``, x = concat(obs, action):
+    ``relu(fc1) -> relu(fc2) -> qvalue``."""
+
+    hidden: Sequence[int] = (256, 256)
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        if len(self.hidden) != 2:
+            raise ValueError(f"QNet needs two hidden sizes, got {self.hidden}")
+        h = nn.relu(_dense(self.hidden[0], "fc1")(x))
+        h = nn.relu(_dense(self.hidden[1], "fc2")(h))
+        return _dense(1, "qvalue")(h)[..., 0]
 
 
 def gaussian_sample(key: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:

@@ -1,0 +1,222 @@
+"""Three kinds of copilot on one world, one set of pilots and the same episodes: the residual
+copilot (the paper's and ours), diffusion shared autonomy and IDA.
+
+    python benchmarks/copilot_kinds.py --env lunar_lander --episodes 1000 --seed 2026 \\
+        --row "none=none" --row "residual (released)=release" \\
+        --row "residual (ours, fast noisy)=models/copilots/lunar_fast_noisy.npz" \\
+        --row "diffusion 0.4=models/copilots/lunar_diffusion.npz?gamma=0.4" \\
+        --row "IDA=models/copilots/lunar_ida.npz" \\
+        --json docs/results/copilot_kinds_lunar.json
+
+Rows are `NAME=SOURCE[?gamma=G][&goals=N]`: any copilot `rsajax.evaluate --copilot` takes (its
+kind is read from the file), with a diffusion / IDA copilot's gamma and an IDA copilot's
+candidate goals overridden. Columns (`--columns`, default all): the expert, the paper's laggy
+(repeat 0.8) and noisy (noise 0.5) surrogates, the imitation people (all BC models), and the
+diffusion paper's laggy (0.85) and noisy (0.3) settings. Every row of a column flies the same
+episodes (the key is the seed folded with the column's index), so rows differ by the copilot
+alone. One compiled rollout serves the whole table (rsajax.evaluation.rollout's unions).
+
+`--cost` instead times each copilot kind's act on its own (no world): `--cost-envs` envs,
+median of `--cost-repeats` calls, for IDA at each of `--cost-goals` candidate-goal counts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from urllib.parse import parse_qs
+
+import benchlib
+
+COLUMNS = {
+    "expert": ("expert", {}),
+    "laggy 0.8": ("laggy", {"p_repeat": 0.8}),
+    "noisy 0.5": ("noisy", {"p_noise": 0.5}),
+    "imitation": ("imitation", {}),
+    "laggy 0.85 (DfSA)": ("laggy", {"p_repeat": 0.85}),
+    "noisy 0.3 (DfSA)": ("noisy", {"p_noise": 0.3}),
+}
+
+
+def parse_row(text: str) -> tuple[str, str, dict]:
+    """'NAME=SOURCE?gamma=0.4&goals=9' -> (name, source, {"gamma": 0.4, "n_goals": 9})."""
+    name, sep, rest = text.partition("=")
+    if not sep or not name or not rest:
+        raise SystemExit(f"--row {text!r}: expected NAME=SOURCE[?gamma=G][&goals=N]")
+    source, _, query = rest.partition("?")
+    options: dict = {}
+    for key, values in parse_qs(query, strict_parsing=bool(query)).items():
+        if key == "gamma":
+            options["gamma"] = float(values[-1])
+        elif key == "goals":
+            options["n_goals"] = int(values[-1])
+        else:
+            raise SystemExit(f"--row {text!r}: unknown option {key!r} (gamma, goals)")
+    return name, source, options
+
+
+def _cell(summary: dict) -> dict:
+    out = {}
+    for rate in ("success", "crash", "timeout"):
+        out[rate] = summary[f"{rate}_rate"]
+        out[f"{rate}_wilson"] = summary["intervals"][f"{rate}_rate"]["wilson"]
+    out["mean_residual_norm"] = summary["mean_residual_norm"]
+    return out
+
+
+def run_table(args) -> dict:
+    import jax
+
+    from rsajax.envs import make
+    from rsajax.evaluation import rollout, sources, stats
+
+    world, params = make(args.env)
+    columns = [c for c in args.columns.split(",") if c] if args.columns else list(COLUMNS)
+    for column in columns:
+        if column not in COLUMNS:
+            raise SystemExit(f"--columns: unknown column {column!r} ({', '.join(COLUMNS)})")
+    pilots = []
+    for column in columns:
+        kind, options = COLUMNS[column]
+        pilots.append(sources.load_pilot(kind, args.env, release_dir=args.release, **options))
+    rows = [parse_row(r) for r in args.row]
+    copilots = [
+        sources.load_copilot_source(src, args.env, release_dir=args.release, **opts)
+        for _, src, opts in rows
+    ]
+    for pilot in pilots:
+        for copilot in copilots:
+            rollout.check_pair(world, params, pilot, copilot)
+    pilot_union = rollout.PilotUnion(pilots)
+    copilot_union = rollout.CopilotUnion(copilots)
+    table: dict = {}
+    start = time.perf_counter()
+    for r, (row, source, options) in enumerate(rows):
+        table[row] = {"source": source, **options, "cells": {}}
+        for c, column in enumerate(columns):
+            key = jax.random.fold_in(jax.random.PRNGKey(args.seed), c)
+            t0 = time.perf_counter()
+            result = rollout.evaluate(
+                world,
+                params,
+                pilot_union.select(c),
+                copilot_union.select(r),
+                args.episodes,
+                key,
+                args.max_steps,
+            )
+            cell = _cell(stats.summarize(result))
+            cell["seconds"] = time.perf_counter() - t0
+            table[row]["cells"][column] = cell
+            print(
+                f"{row:>32} | {column:<18} success {cell['success']:.3f} crash "
+                f"{cell['crash']:.3f} timeout {cell['timeout']:.3f}  ({cell['seconds']:.0f} s)",
+                flush=True,
+            )
+    return {
+        "env": args.env,
+        "episodes": args.episodes,
+        "seed": args.seed,
+        "columns": {c: {"pilot": COLUMNS[c][0], **COLUMNS[c][1]} for c in columns},
+        "rows": table,
+        "seconds": time.perf_counter() - start,
+        "machine": benchlib.machine(),
+        "command": " ".join(sys.argv),
+    }
+
+
+def run_cost(args) -> dict:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from rsajax.envs import lunar
+    from rsajax.evaluation import sources
+
+    n = args.cost_envs
+    obs = jnp.asarray(np.tile(lunar.OBS_MEAN, (n, 1)), jnp.float32)
+    pilot = jax.random.uniform(jax.random.PRNGKey(0), (n, 2), minval=-1.0, maxval=1.0)
+    out = {"envs": n, "repeats": args.cost_repeats, "kinds": {}}
+
+    def time_it(copilot) -> float:
+        act = jax.jit(lambda p, o, a, k: copilot.act(p, o, a, k, False))
+        act(copilot.params, obs, pilot, jax.random.PRNGKey(1)).block_until_ready()
+        times = []
+        for i in range(args.cost_repeats):
+            t0 = time.perf_counter()
+            act(copilot.params, obs, pilot, jax.random.PRNGKey(i)).block_until_ready()
+            times.append(time.perf_counter() - t0)
+        return float(np.median(times))
+
+    for row in args.row:
+        name, source, options = parse_row(row)
+        copilot = sources.load_copilot_source(source, args.env, release_dir=args.release, **options)
+        if copilot is None:
+            continue
+        if "IDA" in copilot.name:
+            for goals in [int(g) for g in args.cost_goals.split(",")]:
+                c = sources.load_copilot_source(
+                    source, args.env, release_dir=args.release, **{**options, "n_goals": goals}
+                )
+                seconds = time_it(c)
+                out["kinds"][f"{name} ({goals} goals)"] = {"goals": goals, "seconds": seconds}
+                print(f"{name:>24} {goals:>4} goals  {seconds * 1e3:8.2f} ms per step", flush=True)
+        else:
+            seconds = time_it(copilot)
+            out["kinds"][name] = {"seconds": seconds}
+            print(f"{name:>24}             {seconds * 1e3:8.2f} ms per step", flush=True)
+    out["machine"] = benchlib.machine()
+    out["command"] = " ".join(sys.argv)
+    return out
+
+
+def markdown(result: dict) -> str:
+    """The table: one row per copilot, success / crash / timeout per column."""
+    columns = list(result["columns"])
+    lines = [
+        "| copilot | " + " | ".join(columns) + " |",
+        "|---|" + "---|" * len(columns),
+    ]
+    for row, entry in result["rows"].items():
+        cells = []
+        for column in columns:
+            c = entry["cells"][column]
+            cells.append(f"{c['success']:.3f} / {c['crash']:.3f} / {c['timeout']:.3f}")
+        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    from rsajax.evaluation import sources
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--env", default="lunar_lander")
+    ap.add_argument("--row", action="append", default=[], help="NAME=SOURCE[?gamma=G][&goals=N]")
+    ap.add_argument("--columns", default=None, help=f"comma list of {', '.join(COLUMNS)}")
+    ap.add_argument("--episodes", type=int, default=1000)
+    ap.add_argument("--seed", type=int, default=2026, help="evaluation seed (pick nothing by it)")
+    ap.add_argument("--max-steps", type=int, default=1000)
+    ap.add_argument("--release", default=str(sources.DEFAULT_RELEASE))
+    ap.add_argument("--json", default=None, help="write the table (or the costs) here")
+    ap.add_argument("--markdown", default=None, help="write the table as markdown here")
+    ap.add_argument("--cost", action="store_true", help="time each copilot's act instead")
+    ap.add_argument("--cost-envs", type=int, default=1000)
+    ap.add_argument("--cost-repeats", type=int, default=20)
+    ap.add_argument("--cost-goals", default="1,3,9,17,33,65")
+    args = ap.parse_args(argv)
+    if not args.row:
+        ap.error("give at least one --row")
+    result = run_cost(args) if args.cost else run_table(args)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+    if args.markdown and not args.cost:
+        Path(args.markdown).write_text(markdown(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,178 @@
+"""`python -m rsajax.train_diffusion`: train a diffusion copilot (and build its IDA copilot).
+
+    python -m rsajax.train_diffusion --config configs/diffusion_lunar.yaml \\
+        --out models/copilots/lunar_diffusion.npz --ida-out models/copilots/lunar_ida.npz
+
+1. The expert (default the paper's TD3 lunar expert) flies `data.n_episodes` episodes of the
+   world; the landed episodes' (goal-free state, expert action) pairs are the data
+   (rsajax.training.diffusion.collect_pairs).
+2. A DDPM is fitted to them (rsajax.training.diffusion.fit; rsajax.models.diffusion).
+3. The model file `--out` (kind "diffusion_copilot") is written with the resolved config,
+   the data's and the fit's facts in its header; with `--ida-out` also an IDA copilot (kind
+   "ida_copilot": the same denoiser, the expert's critics and the candidate goals).
+
+Fly them with `python -m rsajax.evaluate --copilot FILE` (its kind is read from the file).
+Existing files are never overwritten.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rsajax import config as config_lib
+from rsajax.config import ConfigError
+from rsajax.console import to_console
+from rsajax.envs import make
+from rsajax.evaluation.rollout import EvaluationError
+from rsajax.evaluation.sources import DEFAULT_RELEASE, load_pilot
+from rsajax.io import checkpoints as ckpt
+from rsajax.io.model_files import ModelFileError
+from rsajax.io.release import load_lunar_expert_q
+from rsajax.io.torch_pickle import CheckpointError
+from rsajax.models import diffusion, ida
+from rsajax.training import diffusion as training
+
+__all__ = ["train", "build_ida", "main"]
+
+RELEASE_EXPERT = DEFAULT_RELEASE / "lunar_lander_agent"
+
+
+def _expert_file(config: training.DiffusionConfig) -> Path:
+    if config.expert == "release":
+        files = sorted((RELEASE_EXPERT / "ckpts").glob("*.pt"))
+        if not files:
+            raise EvaluationError(f"no released lunar expert under {RELEASE_EXPERT}/ckpts")
+        return files[-1]
+    return Path(config.expert)
+
+
+def train(config: training.DiffusionConfig, log=print) -> tuple[diffusion.DiffusionCopilot, dict]:
+    """Collect the expert's pairs and fit the DDPM: (model, facts for the file's header)."""
+    world, params = make(config.world)
+    expert_path = _expert_file(config)
+    expert = load_pilot("expert", config.world, expert_path)
+    key = jax.random.PRNGKey(config.seed)
+    key_data, key_init, key_fit = jax.random.split(key, 3)
+    start = time.perf_counter()
+    pairs = training.collect_pairs(
+        world,
+        params,
+        expert,
+        "lunar",
+        config.data.n_episodes,
+        key_data,
+        keep=config.data.keep,
+        random_action_prob=config.data.random_action_prob,
+        max_steps=config.data.max_steps,
+    )
+    collect_s = time.perf_counter() - start
+    log(
+        f"data: {pairs.kept} of {pairs.episodes} episodes kept (expert success "
+        f"{pairs.success_rate:.3f}), {len(pairs.states)} pairs, {collect_s:.0f} s"
+    )
+    schedule = diffusion.sigmoid_schedule(
+        config.model.n_steps, config.model.beta_start, config.model.beta_end
+    )
+    model = diffusion.init_diffusion(
+        key_init, "lunar", 2, schedule, config.model.hidden, config.model.gamma
+    )
+    start = time.perf_counter()
+
+    def progress(entry):
+        log(f"step {entry['step']:>6}  loss {entry['loss']:.4f}  {entry['seconds']:.0f} s")
+
+    model, losses = training.fit(
+        model,
+        pairs,
+        key_fit,
+        steps=config.optim.steps,
+        batch_size=config.optim.batch_size,
+        learning_rate=config.optim.learning_rate,
+        grad_clip=config.optim.grad_clip,
+        chunk=config.optim.chunk,
+        log=progress,
+    )
+    fit_s = time.perf_counter() - start
+    facts = {
+        "trained_in": config.world,
+        "expert": str(expert_path),
+        "data": {
+            "episodes": pairs.episodes,
+            "kept": pairs.kept,
+            "pairs": int(len(pairs.states)),
+            "expert_success": pairs.success_rate,
+            "seconds": collect_s,
+        },
+        "fit": {
+            "steps": int(len(losses)),
+            "final_loss": float(np.mean(losses[-min(500, len(losses)) :])),
+            "seconds": fit_s,
+            "device": str(jax.devices()[0].device_kind),
+        },
+        "config": config_lib.to_dict(config),
+        "git_commit": ckpt.git_commit(),
+        "versions": ckpt.versions(),
+    }
+    return model, facts
+
+
+def build_ida(
+    model: diffusion.DiffusionCopilot, config: training.DiffusionConfig, q_source: Path
+) -> ida.IDACopilot:
+    """The IDA copilot of a trained diffusion copilot, with the critics of `q_source`."""
+    critics = load_lunar_expert_q(q_source)
+    return ida.IDACopilot(
+        diffusion=model.replace(gamma=float(config.ida.gamma)),
+        q1=jax.tree.map(jnp.asarray, critics["q1"]),
+        q2=jax.tree.map(jnp.asarray, critics["q2"]),
+        goals=jnp.asarray(ida.candidate_goals(config.ida.n_goals)),
+        margin=float(config.ida.margin),
+        critic=config.ida.critic,
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m rsajax.train_diffusion", description=__doc__.split("\n")[0]
+    )
+    p.add_argument("--config", default=None, help="YAML preset (configs/diffusion_lunar.yaml)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any field")
+    p.add_argument("--out", required=True, help="diffusion copilot file to write (.npz)")
+    p.add_argument("--ida-out", default=None, help="also write the IDA copilot (.npz)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        config = training.load_config(args.config, args.set)
+        outs = [Path(args.out)] + ([Path(args.ida_out)] if args.ida_out else [])
+        for out in outs:
+            if out.suffix != ".npz":
+                raise ConfigError(f"{out}: model files end in .npz")
+            if out.exists():
+                raise ConfigError(f"{out}: already exists; refusing to overwrite it")
+        if args.ida_out and config.world != "lunar_lander":
+            raise ConfigError("--ida-out: the IDA critics are the lunar lander expert's")
+        model, facts = train(config)
+        written = [diffusion.save_diffusion(args.out, model, facts)]
+        if args.ida_out:
+            q_source = _expert_file(config)
+            written.append(ida.save_ida(args.ida_out, build_ida(model, config, q_source), facts))
+    except (ConfigError, EvaluationError, ModelFileError, CheckpointError) as error:
+        print(f"error: {to_console(str(error))}", file=sys.stderr)
+        return 2
+    print(json.dumps({"written": [str(w) for w in written]}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
