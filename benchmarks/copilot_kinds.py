@@ -10,11 +10,18 @@ copilot (the paper's and ours), diffusion shared autonomy and IDA.
 
 Rows are `NAME=SOURCE[?gamma=G][&goals=N]`: any copilot `rsajax.evaluate --copilot` takes (its
 kind is read from the file), with a diffusion / IDA copilot's gamma and an IDA copilot's
-candidate goals overridden. Columns (`--columns`, default all): the expert, the paper's laggy
-(repeat 0.8) and noisy (noise 0.5) surrogates, the imitation people (all BC models), and the
-diffusion paper's laggy (0.85) and noisy (0.3) settings. Every row of a column flies the same
-episodes (the key is the seed folded with the column's index), so rows differ by the copilot
-alone. One compiled rollout serves the whole table (rsajax.evaluation.rollout's unions).
+candidate goals overridden. In `lunar_reacher` the pilots are the project's reacher expert
+(models/experts/lunar_reacher.npz, which sees the target) and its laggy and noisy
+surrogates, and the copilots, trained in the lander, see the world's observation only.
+Columns (`--columns`; default all, and in the reacher expert, laggy 0.8, noisy 0.5): the
+expert, the paper's laggy (repeat 0.8) and noisy (noise 0.5) surrogates, the imitation
+people (all BC models), and the diffusion paper's laggy (0.85) and noisy (0.3) settings.
+Every row of a column flies the same episodes (the key is the seed folded with the column's
+index), so rows differ by the copilot alone. One compiled rollout serves the whole table
+(rsajax.evaluation.rollout's unions).
+
+`--merge A.json B.json ...` joins tables of the same rows flown over different columns (one
+call per column group) into one, written with --json / --markdown.
 
 `--cost` instead times each copilot kind's act on its own (no world): `--cost-envs` envs,
 median of `--cost-repeats` calls, for IDA at each of `--cost-goals` candidate-goal counts.
@@ -67,26 +74,68 @@ def _cell(summary: dict) -> dict:
     return out
 
 
+REACHER_EXPERT = Path(__file__).resolve().parents[1] / "models" / "experts" / "lunar_reacher.npz"
+
+
+def _reacher_pilot(kind: str, options: dict):
+    """A Lunar Reacher surrogate on the project's reacher expert, which sees the target
+    (rsajax.pilots.expert_files.TargetVisibleWorld's 33 values)."""
+    from rsajax.pilots import expert_files
+    from rsajax.pilots import surrogates as pilot_lib
+
+    expert = expert_files.load_expert(REACHER_EXPERT)
+    if kind == "expert":
+        return expert
+    if kind == "laggy":
+        return pilot_lib.laggy(expert, options.get("p_repeat", 0.8))
+    if kind == "noisy":
+        return pilot_lib.noisy(expert, options.get("p_noise", 0.5))
+    raise SystemExit(f"lunar_reacher: no {kind!r} column (the people fly the lander)")
+
+
+def _world_obs_only(copilot):
+    """A copilot reading the world's own 31 values of TargetVisibleWorld's 33: it is not
+    shown the target."""
+    if copilot is None:
+        return None
+
+    def act(params, obs, pilot_action, key, deterministic):
+        return copilot.act(params, obs[..., :31], pilot_action, key, deterministic)
+
+    return copilot._replace(act=act)
+
+
 def run_table(args) -> dict:
     import jax
 
     from rsajax.envs import make
     from rsajax.evaluation import rollout, sources, stats
+    from rsajax.pilots.expert_files import TargetVisibleWorld
 
     world, params = make(args.env)
-    columns = [c for c in args.columns.split(",") if c] if args.columns else list(COLUMNS)
+    reacher = args.env == "lunar_reacher"
+    if reacher:
+        # the reacher's pilots must see the target; the copilots are shown the world's obs
+        world = TargetVisibleWorld(world)
+    default = ["expert", "laggy 0.8", "noisy 0.5"] if reacher else list(COLUMNS)
+    columns = [c for c in args.columns.split(",") if c] if args.columns else default
     for column in columns:
         if column not in COLUMNS:
             raise SystemExit(f"--columns: unknown column {column!r} ({', '.join(COLUMNS)})")
     pilots = []
     for column in columns:
         kind, options = COLUMNS[column]
-        pilots.append(sources.load_pilot(kind, args.env, release_dir=args.release, **options))
+        if reacher:
+            pilots.append(_reacher_pilot(kind, options))
+        else:
+            pilots.append(sources.load_pilot(kind, args.env, release_dir=args.release, **options))
     rows = [parse_row(r) for r in args.row]
     copilots = [
         sources.load_copilot_source(src, args.env, release_dir=args.release, **opts)
         for _, src, opts in rows
     ]
+    if reacher:
+        copilots = [_world_obs_only(c) for c in copilots]
     for pilot in pilots:
         for copilot in copilots:
             rollout.check_pair(world, params, pilot, copilot)
@@ -189,6 +238,29 @@ def markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def merge(paths: list[str]) -> dict:
+    """Tables of the same rows, env, episodes and seed over different columns -> one."""
+    parts = [json.loads(Path(p).read_text()) for p in paths]
+    first = parts[0]
+    out = {**first, "columns": {}, "rows": {}, "parts": []}
+    for part in parts:
+        for key in ("env", "episodes", "seed"):
+            if part[key] != first[key]:
+                raise SystemExit(f"--merge: {key} differs ({part[key]} vs {first[key]})")
+        if list(part["rows"]) != list(first["rows"]):
+            raise SystemExit("--merge: the tables have different rows")
+        out["columns"].update(part["columns"])
+        for row, entry in part["rows"].items():
+            merged = out["rows"].setdefault(row, {**entry, "cells": {}})
+            merged["cells"].update(entry["cells"])
+        out["parts"].append({"command": part["command"], "seconds": part["seconds"]})
+    order = [c for c in COLUMNS if c in out["columns"]]
+    out["columns"] = {c: out["columns"][c] for c in order}
+    out["seconds"] = sum(p["seconds"] for p in parts)
+    del out["command"]
+    return out
+
+
 def main(argv=None) -> int:
     from rsajax.evaluation import sources
 
@@ -203,13 +275,17 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None, help="write the table (or the costs) here")
     ap.add_argument("--markdown", default=None, help="write the table as markdown here")
     ap.add_argument("--cost", action="store_true", help="time each copilot's act instead")
+    ap.add_argument("--merge", nargs="+", default=None, help="join these table JSON files")
     ap.add_argument("--cost-envs", type=int, default=1000)
     ap.add_argument("--cost-repeats", type=int, default=20)
     ap.add_argument("--cost-goals", default="1,3,9,17,33,65")
     args = ap.parse_args(argv)
-    if not args.row:
+    if args.merge:
+        result = merge(args.merge)
+    elif not args.row:
         ap.error("give at least one --row")
-    result = run_cost(args) if args.cost else run_table(args)
+    else:
+        result = run_cost(args) if args.cost else run_table(args)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")

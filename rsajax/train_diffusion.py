@@ -152,6 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    to_console()
     try:
         config = training.load_config(args.config, args.set)
         outs = [Path(args.out)] + ([Path(args.ida_out)] if args.ida_out else [])
@@ -167,8 +168,14 @@ def main(argv: list[str] | None = None) -> int:
         if args.ida_out:
             q_source = _expert_file(config)
             written.append(ida.save_ida(args.ida_out, build_ida(model, config, q_source), facts))
-    except (ConfigError, EvaluationError, ModelFileError, CheckpointError) as error:
-        print(f"error: {to_console(str(error))}", file=sys.stderr)
+    except (
+        ConfigError,
+        EvaluationError,
+        ModelFileError,
+        CheckpointError,
+        FloatingPointError,
+    ) as error:
+        print(f"error: {error}", file=sys.stderr)
         return 2
     print(json.dumps({"written": [str(w) for w in written]}))
     return 0

@@ -4,6 +4,8 @@ policy, its model file and the evaluator's reading of it."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -199,3 +201,42 @@ def test_a_damaged_diffusion_file_is_named(tmp_path):
     other = save_model(tmp_path / "pilot.npz", {"kind": "bc_pilot"}, {"p": {"w": np.zeros(2)}})
     with pytest.raises(EvaluationError, match="not a copilot"):
         load_copilot_source(other, "lunar_lander")
+
+
+def test_train_command_refuses_bad_keys_values_and_existing_files(tmp_path, capsys):
+    from rsajax import train_diffusion
+
+    out = tmp_path / "d.npz"
+    assert train_diffusion.main(["--set", "model.gama=0.4", "--out", str(out)]) == 2
+    assert "model.gama: unknown key" in capsys.readouterr().err
+    assert train_diffusion.main(["--set", "model.gamma=1.5", "--out", str(out)]) == 2
+    assert "model.gamma: in [0, 1]" in capsys.readouterr().err
+    assert train_diffusion.main(["--config", str(tmp_path / "none.yaml"), "--out", str(out)]) == 2
+    assert "none.yaml: not found" in capsys.readouterr().err
+    out.write_bytes(b"kept")
+    assert train_diffusion.main(["--out", str(out)]) == 2
+    assert "already exists" in capsys.readouterr().err
+    assert out.read_bytes() == b"kept"  # nothing that was saved is lost
+    preset = T.load_config(Path(__file__).resolve().parents[1] / "configs" / "diffusion_lunar.yaml")
+    assert preset == T.DiffusionConfig()  # the preset spells out the defaults
+
+
+@pytest.mark.slow
+@pytest.mark.long  # ~85 s warm; CI checks the command's refusals and every piece it calls
+def test_train_command_end_to_end_writes_both_kinds(tmp_path):
+    """A tiny run: the released expert's episodes, a few fit steps, both files, and the
+    evaluator flies them (needs ../shared/rsa_release)."""
+    from rsajax import train_diffusion
+
+    if not train_diffusion.RELEASE_EXPERT.is_dir():
+        pytest.skip(f"{train_diffusion.RELEASE_EXPERT} is not here")
+    d, i = tmp_path / "d.npz", tmp_path / "i.npz"
+    sets = ["data.n_episodes=16", "data.max_steps=300", "optim.steps=40", "optim.chunk=20",
+            "optim.batch_size=64", "ida.n_goals=5"]  # fmt: skip
+    args = [x for s in sets for x in ("--set", s)]
+    assert train_diffusion.main([*args, "--out", str(d), "--ida-out", str(i)]) == 0
+    header, _ = load_model(d, D.KIND)
+    assert header["data"]["episodes"] == 16 and header["fit"]["steps"] == 40
+    assert header["config"]["data"]["max_steps"] == 300
+    ida_copilot = load_copilot_source(i, "lunar_lander")
+    assert ida_copilot.params.goals.shape == (5,)

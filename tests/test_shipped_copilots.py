@@ -134,3 +134,50 @@ def test_lunar_fast_noisy_copilot_meets_the_laggy_pilot_targets(tmp_path):
     laggy, successes, crashes = _lunar_counts(tmp_path, "lunar_fast_noisy.npz", "laggy", n)
     assert p_at_most(successes, n, 0.75) > 1e-3, laggy
     assert p_at_least(crashes, n, 0.12) > 1e-3, laggy
+
+
+# The diffusion and IDA copilots (benchmarks/copilot_kinds.py; docs/results.md, "Three kinds
+# of copilot"), trained on an H200 by configs/diffusion_lunar.yaml. Each flies 200 fresh
+# episodes on the CPU (evaluation seed 12345; the table's is 2026).
+
+
+@pytest.mark.slow
+def test_lunar_diffusion_copilot_meets_the_success_target_with_the_noisy_pilot(tmp_path):
+    """docs/results.md: gamma 0.4 with the paper's noisy pilot 0.741 success / 0.139 crash on
+    1000 episodes (alone 0.252 / 0.742), against the issue's >= 0.60 / <= 0.10: the success
+    target is met, the crash target is not. On 200 fresh episodes: too few successes for
+    0.60 fail at the 0.1% level, and so do crashes no fewer than the pilot's alone."""
+    n = 200
+    noisy, successes, crashes = _lunar_counts(tmp_path, "lunar_diffusion.npz", "noisy", n)
+    assert p_at_most(successes, n, 0.60) > 1e-3, noisy
+    assert p_at_most(crashes, n, 0.742) < 1e-3, noisy
+    assert noisy["copilot"].endswith("(diffusion, gamma 0.4)"), noisy
+
+
+@pytest.mark.slow
+def test_lunar_ida_copilot_keeps_the_experts_success(tmp_path):
+    """IDA's claim: it never degrades a good pilot. docs/results.md: the expert alone 0.977
+    success, with IDA 0.979 (1000 episodes); the issue's bound is 0.95 of the expert's,
+    0.928. Too few successes for 0.928 fail at the 0.1% level on 200 fresh episodes."""
+    n = 200
+    expert, successes, _ = _lunar_counts(tmp_path, "lunar_ida.npz", "expert", n)
+    assert p_at_most(successes, n, 0.95 * 0.977) > 1e-3, expert
+    assert "IDA" in expert["copilot"], expert
+
+
+@pytest.mark.slow
+@pytest.mark.long  # ~4 min on the 2-core CPU; CI flies the IDA copilot with the expert above
+def test_lunar_ida_copilot_meets_both_targets_with_the_diffusion_papers_noisy_pilot(tmp_path):
+    """docs/results.md: with the diffusion paper's noisy pilot (noise 0.3) IDA 0.914 / 0.075
+    and diffusion 0.900 / 0.057 (1000 episodes; alone 0.774 / 0.222): IDA's success at
+    least the diffusion copilot's and crash <= 0.10. On 200 fresh episodes: success below
+    the diffusion copilot's 0.900 or crash above 0.10 fail at the 0.1% level (200 episodes
+    cannot tell 0.914 from 0.900; the test catches an IDA clearly below it)."""
+    n = 200
+    if not RELEASE.is_dir():
+        pytest.skip(f"{RELEASE} (the release's expert) is not here")
+    model = REPO / "models" / "copilots" / "lunar_ida.npz"
+    noisy = _scores(tmp_path, model, "noisy", n, env="lunar_lander", extra=("--p-noise", "0.3"))
+    successes, crashes = round(noisy["success_rate"] * n), round(noisy["crash_rate"] * n)
+    assert p_at_most(successes, n, 0.900) > 1e-3, noisy
+    assert p_at_least(crashes, n, 0.10) > 1e-3, noisy
