@@ -253,12 +253,51 @@ def merge(paths: list[str]) -> dict:
         for row, entry in part["rows"].items():
             merged = out["rows"].setdefault(row, {**entry, "cells": {}})
             merged["cells"].update(entry["cells"])
-        out["parts"].append({"command": part["command"], "seconds": part["seconds"]})
+        # a merged table keeps its parts' commands
+        out["parts"].extend(
+            part.get("parts") or [{"command": part["command"], "seconds": part["seconds"]}]
+        )
     order = [c for c in COLUMNS if c in out["columns"]]
     out["columns"] = {c: out["columns"][c] for c in order}
     out["seconds"] = sum(p["seconds"] for p in parts)
-    del out["command"]
+    out.pop("command", None)
     return out
+
+
+def gamma_plot(result: dict, path: str) -> None:
+    """The diffusion copilot's trade-off: success, crash and the mean change to the pilot's
+    action against gamma, one line per pilot column. Rows "none" (gamma 0) and those with a
+    gamma option that load a diffusion file."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    points = []
+    for row, entry in result["rows"].items():
+        if row == "none":
+            points.append((0.0, entry))
+        elif "gamma" in entry and "ida" not in entry["source"].lower():
+            points.append((float(entry["gamma"]), entry))
+    points.sort(key=lambda p: p[0])
+    if len(points) < 2:
+        raise SystemExit("--gamma-plot: needs the 'none' row and diffusion rows with ?gamma=")
+    gammas = [g for g, _ in points]
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    for column in result["columns"]:
+        for ax, key in zip(axes, ("success", "crash", "mean_residual_norm"), strict=True):
+            ax.plot(gammas, [e["cells"][column][key] for _, e in points], marker="o", label=column)
+    for ax, title in zip(axes, ("success", "crash", "mean |applied - pilot|"), strict=True):
+        ax.set_title(title)
+        ax.set_xlabel("gamma (forward-diffusion ratio)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(
+        f"Diffusion copilot in {result['env']}: {result['episodes']} episodes a point, "
+        f"seed {result['seed']}, {result['machine'].get('device_kind', '')}"
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
 
 
 def main(argv=None) -> int:
@@ -276,6 +315,7 @@ def main(argv=None) -> int:
     ap.add_argument("--markdown", default=None, help="write the table as markdown here")
     ap.add_argument("--cost", action="store_true", help="time each copilot's act instead")
     ap.add_argument("--merge", nargs="+", default=None, help="join these table JSON files")
+    ap.add_argument("--gamma-plot", default=None, help="draw the diffusion rows against gamma")
     ap.add_argument("--cost-envs", type=int, default=1000)
     ap.add_argument("--cost-repeats", type=int, default=20)
     ap.add_argument("--cost-goals", default="1,3,9,17,33,65")
@@ -291,6 +331,8 @@ def main(argv=None) -> int:
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
     if args.markdown and not args.cost:
         Path(args.markdown).write_text(markdown(result))
+    if args.gamma_plot and not args.cost:
+        gamma_plot(result, args.gamma_plot)
     return 0
 
 
