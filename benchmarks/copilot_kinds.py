@@ -184,6 +184,7 @@ def run_cost(args) -> dict:
 
     from rsajax.envs import lunar
     from rsajax.evaluation import sources
+    from rsajax.models import ida
 
     n = args.cost_envs
     obs = jnp.asarray(np.tile(lunar.OBS_MEAN, (n, 1)), jnp.float32)
@@ -205,7 +206,7 @@ def run_cost(args) -> dict:
         copilot = sources.load_copilot_source(source, args.env, release_dir=args.release, **options)
         if copilot is None:
             continue
-        if "IDA" in copilot.name:
+        if isinstance(copilot.params, ida.IDACopilot):
             for goals in [int(g) for g in args.cost_goals.split(",")]:
                 c = sources.load_copilot_source(
                     source, args.env, release_dir=args.release, **{**options, "n_goals": goals}

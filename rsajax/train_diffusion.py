@@ -32,32 +32,37 @@ from rsajax.config import ConfigError
 from rsajax.console import to_console
 from rsajax.envs import make
 from rsajax.evaluation.rollout import EvaluationError
-from rsajax.evaluation.sources import DEFAULT_RELEASE, load_pilot
+from rsajax.evaluation.sources import DEFAULT_RELEASE, load_pilot, world_family
 from rsajax.io import checkpoints as ckpt
 from rsajax.io.model_files import ModelFileError
 from rsajax.io.release import load_lunar_expert_q
 from rsajax.io.torch_pickle import CheckpointError
 from rsajax.models import diffusion, ida
+from rsajax.pilots import factory as pilot_factory
 from rsajax.training import diffusion as training
 
 __all__ = ["train", "build_ida", "main"]
 
-RELEASE_EXPERT = DEFAULT_RELEASE / "lunar_lander_agent"
+RELEASE_EXPERT = DEFAULT_RELEASE / pilot_factory.RELEASE_EXPERT["lunar"]
 
 
 def _expert_file(config: training.DiffusionConfig) -> Path:
-    if config.expert == "release":
-        files = sorted((RELEASE_EXPERT / "ckpts").glob("*.pt"))
-        if not files:
-            raise EvaluationError(f"no released lunar expert under {RELEASE_EXPERT}/ckpts")
-        return files[-1]
-    return Path(config.expert)
+    """The expert's model file: the release's newest TD3 checkpoint, or `config.expert`."""
+    source = RELEASE_EXPERT if config.expert == "release" else Path(config.expert)
+    try:
+        return pilot_factory.model_file(source, "expert")
+    except pilot_factory.PilotSourceError as error:
+        raise ConfigError(f"expert: {error}") from None
 
 
-def train(config: training.DiffusionConfig, log=print) -> tuple[diffusion.DiffusionCopilot, dict]:
-    """Collect the expert's pairs and fit the DDPM: (model, facts for the file's header)."""
+def train(
+    config: training.DiffusionConfig, log=print, expert_path: Path | None = None
+) -> tuple[diffusion.DiffusionCopilot, dict]:
+    """Collect the expert's pairs and fit the DDPM: (model, facts for the file's header).
+    `expert_path`: the expert's file when the caller has resolved it already."""
     world, params = make(config.world)
-    expert_path = _expert_file(config)
+    family = world_family(config.world)
+    expert_path = _expert_file(config) if expert_path is None else expert_path
     expert = load_pilot("expert", config.world, expert_path)
     key = jax.random.PRNGKey(config.seed)
     key_data, key_init, key_fit = jax.random.split(key, 3)
@@ -66,7 +71,7 @@ def train(config: training.DiffusionConfig, log=print) -> tuple[diffusion.Diffus
         world,
         params,
         expert,
-        "lunar",
+        family,
         config.data.n_episodes,
         key_data,
         keep=config.data.keep,
@@ -82,7 +87,7 @@ def train(config: training.DiffusionConfig, log=print) -> tuple[diffusion.Diffus
         config.model.n_steps, config.model.beta_start, config.model.beta_end
     )
     model = diffusion.init_diffusion(
-        key_init, "lunar", 2, schedule, config.model.hidden, config.model.gamma
+        key_init, family, int(world.action_size), schedule, config.model.hidden, config.model.gamma
     )
     start = time.perf_counter()
 
@@ -125,10 +130,10 @@ def train(config: training.DiffusionConfig, log=print) -> tuple[diffusion.Diffus
 
 
 def build_ida(
-    model: diffusion.DiffusionCopilot, config: training.DiffusionConfig, q_source: Path
+    model: diffusion.DiffusionCopilot, config: training.DiffusionConfig, critics: dict
 ) -> ida.IDACopilot:
-    """The IDA copilot of a trained diffusion copilot, with the critics of `q_source`."""
-    critics = load_lunar_expert_q(q_source)
+    """The IDA copilot of a trained diffusion copilot, with the expert's `critics`
+    (rsajax.io.release.load_lunar_expert_q's {"q1", "q2"})."""
     return ida.IDACopilot(
         diffusion=model.replace(gamma=float(config.ida.gamma)),
         q1=jax.tree.map(jnp.asarray, critics["q1"]),
@@ -161,13 +166,14 @@ def main(argv: list[str] | None = None) -> int:
                 raise ConfigError(f"{out}: model files end in .npz")
             if out.exists():
                 raise ConfigError(f"{out}: already exists; refusing to overwrite it")
-        if args.ida_out and config.world != "lunar_lander":
-            raise ConfigError("--ida-out: the IDA critics are the lunar lander expert's")
-        model, facts = train(config)
+        expert_path = _expert_file(config)
+        # the critics are read before training, so an expert without them (a project
+        # expert) is refused at once rather than after the fit
+        critics = load_lunar_expert_q(expert_path) if args.ida_out else None
+        model, facts = train(config, expert_path=expert_path)
         written = [diffusion.save_diffusion(args.out, model, facts)]
         if args.ida_out:
-            q_source = _expert_file(config)
-            written.append(ida.save_ida(args.ida_out, build_ida(model, config, q_source), facts))
+            written.append(ida.save_ida(args.ida_out, build_ida(model, config, critics), facts))
     except (
         ConfigError,
         EvaluationError,

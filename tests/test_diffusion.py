@@ -213,6 +213,16 @@ def test_train_command_refuses_bad_keys_values_and_existing_files(tmp_path, caps
     assert "model.gamma: in [0, 1]" in capsys.readouterr().err
     assert train_diffusion.main(["--config", str(tmp_path / "none.yaml"), "--out", str(out)]) == 2
     assert "none.yaml: not found" in capsys.readouterr().err
+    # an expert without critics is refused before any training when IDA is asked for
+    project = Path(__file__).resolve().parents[1] / "models" / "experts" / "lunar_lander.npz"
+    ida_out = tmp_path / "i.npz"
+    code = train_diffusion.main(
+        ["--set", f"expert={project}", "--out", str(out), "--ida-out", str(ida_out)]
+    )
+    assert code == 2 and "expected 'ida_copilot'" in capsys.readouterr().err
+    assert not out.exists() and not ida_out.exists()
+    assert train_diffusion.main(["--set", "expert=/no/such.pt", "--out", str(out)]) == 2
+    assert "expert: /no/such.pt does not exist" in capsys.readouterr().err
     out.write_bytes(b"kept")
     assert train_diffusion.main(["--out", str(out)]) == 2
     assert "already exists" in capsys.readouterr().err

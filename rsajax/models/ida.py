@@ -78,17 +78,19 @@ class IDACopilot:
 
 
 def expert_q(model: IDACopilot, obs_raw: jax.Array, action: jax.Array) -> jax.Array:
-    """Q(s | g, a) for every candidate goal: obs_raw [n, obs], action [n, 2] -> [n, N]."""
+    """Q(s | g, a) for every candidate goal: obs_raw [n, obs], action [..., n, 2] -> [..., n, N]
+    (leading dims of `action`, e.g. the copilot's and the pilot's actions stacked, share one
+    pass of the critic)."""
     mean, scale = obs_normalisation("lunar")
     mean, scale = jnp.asarray(mean[:_EXPERT_INPUTS]), jnp.asarray(scale[:_EXPERT_INPUTS])
     x = obs_raw[:, :_EXPERT_INPUTS].astype(F32)
     n, n_goals = x.shape[0], model.goals.shape[0]
     x = jnp.broadcast_to(x[:, None, :], (n, n_goals, _EXPERT_INPUTS))
     x = x.at[:, :, _GOAL_INDEX].set(jnp.broadcast_to(model.goals[None, :], (n, n_goals)))
-    inputs = jnp.concatenate(
-        [(x - mean) / scale, jnp.broadcast_to(action[:, None, :].astype(F32), (n, n_goals, 2))],
-        axis=-1,
-    )
+    lead = action.shape[:-2]
+    states = jnp.broadcast_to((x - mean) / scale, lead + (n, n_goals, _EXPERT_INPUTS))
+    actions = jnp.broadcast_to(action[..., None, :].astype(F32), lead + (n, n_goals, 2))
+    inputs = jnp.concatenate([states, actions], axis=-1)
     q = QNet().apply(model.q1, inputs)
     if model.critic == "min":
         q = jnp.minimum(q, QNet().apply(model.q2, inputs))
@@ -116,7 +118,8 @@ def ida_act(
     del deterministic  # the diffusion copilot is a sampler
     pilot = jnp.clip(pilot_action.astype(F32), -1.0, 1.0)
     proposed = diffusion.assist(model.diffusion, obs_raw, pilot, key)
-    score = intervention_score(expert_q(model, obs_raw, proposed), expert_q(model, obs_raw, pilot))
+    q_copilot, q_pilot = expert_q(model, obs_raw, jnp.stack([proposed, pilot]))
+    score = intervention_score(q_copilot, q_pilot)
     return jnp.where(intervene(score, model.margin)[:, None], proposed - pilot, 0.0)
 
 
