@@ -53,7 +53,6 @@ on_accelerator:
   - env.n_envs=2048
   - ppo.rollout_steps=16
   - env.stagger_start=true
-  - env.solver_unroll=8
   - env.reset_pool=512
   - log.updates_per_chunk=28
   - log.checkpoint_every_chunks=4

@@ -166,6 +166,15 @@ class LunarParams:
     # _contact_compacted_solver, _compacted_position_solver). Off: every env sweeps its
     # four empty slots, and the batch's position loop runs until its slowest env is done.
     compact_contacts: bool = struct.field(pytree_node=False, default=True)
+    # where the solver's loops run (lunar_kernel.MODES): "auto" runs the velocity sweeps
+    # and the position passes of a batch as one Pallas kernel each on a GPU (the XLA
+    # form's every sweep is a trip of a device loop there: latency-bound) and as XLA
+    # loops elsewhere; "xla" and "pallas" force one; "interpret" runs the kernels
+    # through Pallas's interpreter on any backend (slow: for checking them on a CPU).
+    # Same arithmetic either way: states agree to float32 rounding.
+    solver_kernel: str = struct.field(pytree_node=False, default="auto")
+    # envs per kernel program (one per GPU thread; a power of two, 32 = one warp)
+    kernel_block: int = struct.field(pytree_node=False, default=32)
 
 
 _STATIC_INT_FIELDS = (
@@ -213,7 +222,7 @@ def validate_params(params: LunarParams) -> LunarParams:
             continue
         if field in (
             "hull_vertices", "hull_local_center", "unroll_loops", "block_motor",
-            "closed_form_sweeps", "compact_contacts",
+            "closed_form_sweeps", "compact_contacts", "solver_kernel", "kernel_block",
         ):  # fmt: skip
             continue
         try:
@@ -240,6 +249,15 @@ def validate_params(params: LunarParams) -> LunarParams:
         raise ValueError("LunarParams.sweep_unroll must be >= 1")
     if params.position_unroll < 1:
         raise ValueError("LunarParams.position_unroll must be >= 1")
+    from .lunar_kernel import MODES
+
+    if params.solver_kernel not in MODES:
+        raise ValueError(
+            f"LunarParams.solver_kernel must be one of {MODES}, got {params.solver_kernel!r}"
+        )
+    block = params.kernel_block
+    if not isinstance(block, int) or block < 1 or block & (block - 1):
+        raise ValueError(f"LunarParams.kernel_block must be a power of two, got {block!r}")
     for lo, hi in (("leg0_lower", "leg0_upper"), ("leg1_lower", "leg1_upper")):
         if not np.all(np.asarray(getattr(params, lo)) < np.asarray(getattr(params, hi))):
             raise ValueError(f"LunarParams.{lo} must be < LunarParams.{hi}")

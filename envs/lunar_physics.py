@@ -808,6 +808,18 @@ def _pairs(a):
     )
 
 
+def _sweep_consts(jc, cc):
+    """The sweeps' constants as scalars: (joints, (ma, ia, mb, ib), mans), joints the
+    two `_joint_consts`, mans [leg][slot] `_contact_consts` (None without contacts)."""
+    joints = [_joint_consts(jc, j) for j in range(2)]
+    mans = (
+        None
+        if cc is None
+        else [[_contact_consts(cc, leg, slot) for slot in range(N_SLOTS)] for leg in range(2)]
+    )
+    return joints, (jc["ma"], jc["ia"], jc["mb"], jc["ib"]), mans
+
+
 def _sweep_functions(jc, max_motor, block, cc, friction):
     """One sweep of the two joints, and one of joints then contacts, on a flat carry.
 
@@ -817,13 +829,14 @@ def _sweep_functions(jc, max_motor, block, cc, friction):
     Each function is sweep(i, carry, codes=False) -> carry, or (carry, codes) with
     codes=True: the branch every clamp took, as int32 scalars in a flat tuple, and the
     friction clamps' sides apart (see `_affine_sweeps`)."""
-    ma, ia, mb, ib = jc["ma"], jc["ia"], jc["mb"], jc["ib"]
-    joints = [_joint_consts(jc, j) for j in range(2)]
-    mans = (
-        None
-        if cc is None
-        else [[_contact_consts(cc, leg, slot) for slot in range(N_SLOTS)] for leg in range(2)]
-    )
+    joints, masses, mans = _sweep_consts(jc, cc)
+    return _scalar_sweep_functions(joints, masses, max_motor, block, mans, friction)
+
+
+def _scalar_sweep_functions(joints, masses, max_motor, block, mans, friction, segment=_segment):
+    """`_sweep_functions` on constants already in scalars (`_sweep_consts`); `segment`
+    is `_segment` or, inside a GPU kernel, a plain call (see `lunar_kernel`)."""
+    ma, ia, mb, ib = masses
 
     def joint_sweep(i, carry, codes=False):
         (va, wa, vb0, wb0, vb1, wb1), (jimp, motor) = carry
@@ -833,7 +846,7 @@ def _sweep_functions(jc, max_motor, block, cc, friction):
         for j in (1, 0):  # Box2D's island order: the joint of leg 1 first
             out = _s_joint_velocity(
                 va, wa, legs_v[j], legs_w[j], jimp[j], motor[j], joints[j],
-                ma, ia, mb, ib, max_motor, block=block, segment=functools.partial(_segment, i),
+                ma, ia, mb, ib, max_motor, block=block, segment=functools.partial(segment, i),
                 codes=codes,
             )  # fmt: skip
             va, wa, legs_v[j], legs_w[j], jimp[j], motor[j] = out[:6]
@@ -853,7 +866,7 @@ def _sweep_functions(jc, max_motor, block, cc, friction):
         for leg in range(2):
             v, wl = bodies[2 + 2 * leg], bodies[3 + 2 * leg]
             for slot in range(N_SLOTS):
-                res = _segment(
+                res = segment(
                     i, functools.partial(_s_contact_velocity, codes=codes),
                     v, wl, mans[leg][slot], ni[leg][slot], ti[leg][slot], mb, ib, friction,
                 )  # fmt: skip
@@ -882,6 +895,7 @@ def _velocity_sweeps(
     unroll,
     affine=False,
     compact=True,
+    kernel=None,
 ):
     """Box2D's velocity iterations: `n_joint_only` sweeps of the two joints, then (if
     `contacts` = (cc, ni, ti, friction, n_full)) `n_full` sweeps of joints then contacts.
@@ -890,7 +904,9 @@ def _velocity_sweeps(
     [2, 2, 2]. With `affine`, each run of sweeps goes through `_affine_sweeps` where its
     clamps hold (the same sweeps in closed form), and the sequential sweeps otherwise.
     With `compact` (and contacts, on a CPU), a batch sweeps its envs' empty contact slots
-    only where some slot has points (`_contact_compacted_solver`).
+    only where some slot has points (`_contact_compacted_solver`). With `kernel` =
+    (block, interpret) (`_kernel_setting`), and not `affine`, a batch runs the sweeps
+    in one Pallas kernel (`lunar_kernel.velocity_sweeps`).
     Returns (vel, w, impulse, motor_impulse, ni, ti), closed_form []: ni/ti None
     without contacts, closed_form whether the closed form was used."""
     block = bool(jc["block_motor"])
@@ -903,6 +919,10 @@ def _velocity_sweeps(
     args = (vel, w, impulse, motor_impulse, arrays, max_motor, cc, ni, ti, friction)
     if affine and max(n_joint_only, n_full) >= AFFINE_MIN_SWEEPS:
         return _affine_solver(static)(*args)
+    if kernel is not None:
+        from . import lunar_kernel
+
+        return lunar_kernel.velocity_sweeps(static, *kernel, *args), jnp.zeros((), bool)
     if compact and cc is not None and n_full > 0 and jax.default_backend() == "cpu":
         # on a GPU the contacts widen the sweeps without deepening them, and a loop
         # over gathered chunks would cost a host sync per trip
@@ -1265,7 +1285,28 @@ def _position_iterations(com, ang, jp, mans, ma, ia, mb, ib, n, unroll=1):
     every `unroll` passes (a pass after the exit leaves the bodies unchanged).
 
     com [3, 2], ang [3]. Returns com, ang, solved []."""
-    bodies = tuple(((com[b, 0], com[b, 1]), ang[b]) for b in range(3))
+    bodies = _position_carry_in(com, ang)
+    one_pass = _position_pass(jp, mans, ma, ia, mb, ib)
+    bodies, solved = _loop_until_done(n, one_pass, (bodies, jnp.zeros((), bool)), unroll)
+    com, ang = _position_carry_out(bodies)
+    return com, ang, solved
+
+
+def _position_carry_in(com, ang):
+    """com [3, 2], ang [3] -> per body ((x, y), angle) scalars."""
+    return tuple(((com[b, 0], com[b, 1]), ang[b]) for b in range(3))
+
+
+def _position_carry_out(bodies):
+    com = jnp.asarray([list(b[0]) for b in bodies], F32)
+    ang = jnp.stack([b[1] for b in bodies])
+    return com, ang
+
+
+def _position_pass(jp, mans, ma, ia, mb, ib):
+    """One of Box2D's position passes, one_pass(i, (bodies, done)) -> (bodies, done)
+    on `_position_carry_in` scalars: contacts (if `mans`), then the joints (leg 1's
+    first); an env already done keeps its bodies."""
 
     def one_pass(_, carry):
         bodies, done = carry
@@ -1291,18 +1332,20 @@ def _position_iterations(com, ang, jp, mans, ma, ia, mb, ib, n, unroll=1):
         )
         return kept, done | okay
 
-    bodies, solved = _loop_until_done(n, one_pass, (bodies, jnp.zeros((), bool)), unroll)
-    com = jnp.asarray([list(b[0]) for b in bodies], F32)
-    ang = jnp.stack([b[1] for b in bodies])
-    return com, ang, solved
+    return one_pass
 
 
 POSITION_FIRST_PASSES = 4
 
 
-def _solve_positions(com, ang, jp, mans, ma, ia, mb, ib, n, unroll, compact):
-    """`_position_iterations`, on a CPU under vmap (`compact`) through
-    `_compacted_position_solver` (same results per env)."""
+def _solve_positions(com, ang, jp, mans, ma, ia, mb, ib, n, unroll, compact, kernel=None):
+    """`_position_iterations`: with `kernel` (`_kernel_setting`) in one Pallas kernel per
+    batch (`lunar_kernel.position_iterations`), else on a CPU under vmap (`compact`)
+    through `_compacted_position_solver` (same results per env)."""
+    if kernel is not None:
+        from . import lunar_kernel
+
+        return lunar_kernel.position_iterations(n, *kernel, com, ang, jp, mans, ma, ia, mb, ib)
     if compact and mans is not None and n > POSITION_FIRST_PASSES:
         if jax.default_backend() == "cpu":
             return _compacted_position_solver(n)(com, ang, jp, mans, ma, ia, mb, ib)
@@ -1383,6 +1426,21 @@ def _loop(n, body, init, unroll):
     return jax.lax.fori_loop(0, n, body, init, unroll=max(1, min(int(unroll), n)))
 
 
+# With the GPU kernels, unroll the TOI's eight short loop trips (each trip of a rolled
+# loop waits on the host there). Never on a CPU: unrolled, XLA:CPU's fusion recomputes
+# the chains so much that one step at 8 envs ran for minutes.
+_UNROLL_TOI = False
+
+
+def _kernel_setting(params):
+    """(block, interpret) when `params` run the solver loops as Pallas kernels
+    (`LunarParams.solver_kernel`, resolved for the backend being traced for), else None."""
+    from . import lunar_kernel
+
+    mode = lunar_kernel.kernel_mode(params)
+    return None if mode is None else (int(params.kernel_block), mode == "interpret")
+
+
 def _step_in_air(bodies, mem, params, vel_iters, pos_iters, unroll):
     """`step` for a world whose bodies cannot reach the ground: joints only."""
     dt = jnp.asarray(params.dt, F32)
@@ -1397,15 +1455,16 @@ def _step_in_air(bodies, mem, params, vel_iters, pos_iters, unroll):
     ma, ia, mb, ib = inv_m[0], inv_i[0], inv_m[1], inv_i[1]
     max_motor = dt * jnp.asarray(params.motor_torque, F32)
 
+    kernel = _kernel_setting(params)
     (vel, w, impulse, motor_impulse, _, _), closed_form = _velocity_sweeps(
         vel, w, impulse, motor_impulse, jc, max_motor, vel_iters, None, unroll,
-        params.closed_form_sweeps,
+        params.closed_form_sweeps, kernel=kernel,
     )  # fmt: skip
     vel, w, com, ang = _integrate(bodies, vel, w, dt)
 
     jp = _joint_position_consts(params, new_state, motor_mass)
-    com, ang, solved = _position_iterations(
-        com, ang, jp, None, ma, ia, mb, ib, pos_iters, params.position_unroll
+    com, ang, solved = _solve_positions(
+        com, ang, jp, None, ma, ia, mb, ib, pos_iters, params.position_unroll, False, kernel
     )
     vel, w, sleep_time, asleep = _sleep(vel, w, mem.sleep_time, solved, dt)
     new_mem = mem.replace(
@@ -1551,10 +1610,11 @@ def step(
     # smaller: in free flight this is exactly Box2D's scheme, on the ground the joints
     # start the contact sweeps close to their solution.
     contact_iters = min(params.contact_iterations, vel_iters)
+    kernel = _kernel_setting(params)
     (vel, w, impulse, motor_impulse, ni, ti), closed_form = _velocity_sweeps(
         vel, w, impulse, motor_impulse, jc, max_motor, vel_iters - contact_iters,
         (cc, ni, ti, friction, contact_iters), unroll, params.closed_form_sweeps,
-        params.compact_contacts,
+        params.compact_contacts, kernel,
     )  # fmt: skip
 
     # 4. integrate positions with Box2D's per-step caps
@@ -1565,7 +1625,7 @@ def step(
     mans = [[_position_consts(m, leg, slot) for slot in range(N_SLOTS)] for leg in range(2)]
     com, ang, position_solved = _solve_positions(
         com, ang, jp, mans, ma, ia, mb, ib, pos_iters, params.position_unroll,
-        params.compact_contacts,
+        params.compact_contacts, kernel,
     )  # fmt: skip
 
     # 6. sleep
@@ -1575,8 +1635,9 @@ def step(
 
     # 7. continuous collision of the legs against the ground, and the hull's TOI touch
     new_bodies, toi_touch = _leg_time_of_impact(
-        bodies, new_bodies, terrain, params, inv_m, inv_i, friction, vel_iters, unroll
-    )
+        bodies, new_bodies, terrain, params, inv_m, inv_i, friction, vel_iters,
+        unroll_toi=_UNROLL_TOI and kernel is not None and not kernel[1],
+    )  # fmt: skip
     toi_touch = toi_touch & ~falls_asleep
     seg_touch = seg_touch | toi_touch
     leg_contact = leg_contact | jnp.any(toi_touch & ~mem.leg_touching, axis=1)
@@ -1629,7 +1690,9 @@ def polygon_separation(com, angle, local_center, local_v, local_n, terrain):
     return jnp.min(jnp.maximum(edge_sep, poly_sep))
 
 
-def _leg_time_of_impact(start, end, terrain, params, inv_m, inv_i, friction, vel_iters, unroll):
+def _leg_time_of_impact(
+    start, end, terrain, params, inv_m, inv_i, friction, vel_iters, unroll_toi=False
+):
     """Box2D's SolveTOI for each leg that would end the step too deep in the ground.
 
     The leg is moved back along its sweep (linear in centre and angle) to where its
@@ -1666,8 +1729,8 @@ def _leg_time_of_impact(start, end, terrain, params, inv_m, inv_i, friction, vel
             )
 
         one = jnp.ones((), F32)
-        lo, s_lo, hi, s_hi = jax.lax.fori_loop(
-            0, params.toi_root_iterations, secant, (0.0 * one, s_start, one, s_end)
+        lo, s_lo, hi, s_hi = _loop(
+            params.toi_root_iterations, secant, (0.0 * one, s_start, one, s_end), unroll_toi
         )
         alpha = jnp.clip(lo + (s_lo - target) * _safe_div(hi - lo, s_lo - s_hi), lo, hi)
         c = c0 + alpha * (c1 - c0)
@@ -1693,7 +1756,10 @@ def _leg_time_of_impact(start, end, terrain, params, inv_m, inv_i, friction, vel
             return _s_where(ok, cc, nc), jnp.where(ok, aa, na), ok | (ms >= -1.5 * LINEAR_SLOP)
 
         cc, aa, _ = _loop(
-            params.toi_position_iterations, push_out, ((c[0], c[1]), a, jnp.zeros((), bool)), False
+            params.toi_position_iterations,
+            push_out,
+            ((c[0], c[1]), a, jnp.zeros((), bool)),
+            unroll_toi,
         )
         cc = jnp.stack(cc)
         # velocity solve of the leg's contacts alone, no warm start
@@ -1720,7 +1786,7 @@ def _leg_time_of_impact(start, end, terrain, params, inv_m, inv_i, friction, vel
 
         none = tuple((zero, zero) for _ in range(N_SLOTS))
         v2_, w2_, _, _ = _loop(
-            params.toi_velocity_iterations, body, ((v[0], v[1]), w, none, none), False
+            params.toi_velocity_iterations, body, ((v[0], v[1]), w, none, none), unroll_toi
         )
         v2_ = jnp.stack(v2_)
         h = (1.0 - alpha) * dt

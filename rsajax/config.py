@@ -91,6 +91,13 @@ class EnvConfig:
     (`LunarParams.closed_form_sweeps`). A speed setting that is not exact: float32
     rounding of the powers moves trajectories off Box2D's (docs/lunar.md), so it is off
     by default and the paper's presets leave it off."""
+    solver_kernel: str = "auto"
+    """Lunar worlds: where the Box2D solver's loops run (`LunarParams.solver_kernel`):
+    "auto" runs the velocity sweeps and the position passes as one Pallas kernel each on
+    a GPU and as XLA loops elsewhere; "xla" forces the XLA loops, "pallas" the kernels
+    (GPU only), "interpret" the kernels through Pallas's interpreter (slow; for checking
+    them on a CPU). The same arithmetic (states agree to float32 rounding); a pure speed
+    setting (docs/performance.md)."""
     reset_pool: int = 0
     """Fresh env states made ahead, per rollout (0: off). With P > 0 each rollout first
     resets P envs at once on fresh keys, and an env that finishes during the rollout
@@ -599,6 +606,16 @@ def validate(config: TrainConfig) -> None:
         f"the fuel term needs a lunar world's engine powers; {e.name!r} has none (set false)",
     )
     _require(e.solver_unroll >= 1, "env.solver_unroll", f"must be >= 1, got {e.solver_unroll}")
+    _require(
+        e.solver_kernel in ("auto", "xla", "pallas", "interpret"),
+        "env.solver_kernel",
+        f"must be one of auto, xla, pallas, interpret; got {e.solver_kernel!r}",
+    )
+    _require(
+        e.solver_kernel == "auto" or e.name.startswith("lunar"),
+        "env.solver_kernel",
+        f"only the lunar worlds have a Box2D solver to run as kernels; {e.name!r} has none",
+    )
     _require(e.reset_pool >= 0, "env.reset_pool", f"must be >= 0 (0: off), got {e.reset_pool}")
     _require(
         e.solver_unroll == 1 or e.name.startswith("lunar"),

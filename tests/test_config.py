@@ -106,6 +106,8 @@ def test_frozen():
         (["env.solver_unroll=0"], "env.solver_unroll"),
         (["env.fuel_term=false", "env.name=affine", "env.solver_unroll=4"], "env.solver_unroll"),
         (["env.reset_pool=-1"], "env.reset_pool"),
+        (["env.solver_kernel=cuda"], "env.solver_kernel"),
+        (["env.fuel_term=false", "env.name=affine", "env.solver_kernel=xla"], "env.solver_kernel"),
         (
             ["env.fuel_term=false", "env.name=affine", "env.closed_form_sweeps=true"],
             "env.closed_form_sweeps",

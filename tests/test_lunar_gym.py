@@ -103,6 +103,24 @@ def _our_bodies(state, params):
 # seed 11 in the slow suite, to keep the default suite within its 15 minutes
 @pytest.mark.parametrize("seed", [3, pytest.param(11, marks=pytest.mark.slow)])
 def test_free_flight_matches_gymnasium(seed):
+    _fly_beside_gymnasium(seed, lunar.LunarParams(), _STEP)
+
+
+# slow: the interpreted kernels compile for about 2 min on 2 cores
+@pytest.mark.slow
+def test_gpu_kernel_free_flight_matches_gymnasium():
+    """The same flight through the GPU kernels (Pallas's interpreter on a CPU): they run
+    only for a batch, so the step is vmapped over a batch of one."""
+    batched = jax.jit(jax.vmap(lunar.LUNAR_LANDER.step_with_dispersion, in_axes=(0, 0, 0, None)))
+
+    def step(state, action, dispersion, params):
+        one = jax.tree.map(lambda x: x[None], (state, action, dispersion))
+        return jax.tree.map(lambda x: x[0], batched(*one, params))
+
+    _fly_beside_gymnasium(3, lunar.LunarParams(solver_kernel="interpret"), step)
+
+
+def _fly_beside_gymnasium(seed, params, step):
     assert ENV_ID in gym.registry, f"{ENV_ID} missing from gymnasium {gym.__version__}"
     env = gym.make(ENV_ID).unwrapped
     env.reset(seed=seed)
@@ -114,10 +132,8 @@ def test_free_flight_matches_gymnasium(seed):
     dispersions = rng.uniform(-1.0, 1.0, (N_STEPS, 2))
     env.np_random = _ScriptedRandom(dispersions.reshape(-1).tolist())
 
-    params = lunar.LunarParams()
     world = lunar.LUNAR_LANDER
     state = _copy_state(env, world.reset(jax.random.PRNGKey(0), params), params)
-    step = _STEP
 
     np.testing.assert_allclose(np.asarray(_our_bodies(state, params)), _gym_bodies(env), atol=1e-5)
     worst = 0.0

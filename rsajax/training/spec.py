@@ -158,13 +158,16 @@ class Trainer(NamedTuple):
 
 def make_config_world(env_cfg) -> tuple:
     """(world, params) of an `EnvConfig`: the registered world with the config's
-    settings of its params applied (env.solver_unroll), as the trainer steps it."""
+    settings of its params applied (env.solver_unroll, closed_form_sweeps, solver_kernel),
+    as the trainer steps it."""
     world, world_params = make_world(env_cfg.name)
     if env_cfg.solver_unroll != 1:  # a static field: part of the compiled program
         k = env_cfg.solver_unroll
         world_params = world_params.replace(sweep_unroll=k, position_unroll=k)
     if env_cfg.closed_form_sweeps:
         world_params = world_params.replace(closed_form_sweeps=True)
+    if env_cfg.solver_kernel != "auto":
+        world_params = world_params.replace(solver_kernel=env_cfg.solver_kernel)
     return world, world_params
 
 
