@@ -19,9 +19,14 @@ Variants (`--variants`, comma-separated):
   whole        `batched_autoreset_step` resetting the whole batch in steps where any env
                finished (reset_chunk=0), and `compact_contacts=False`: the trainer's
                world before the compaction
+  xla          exact, with the solver's loops as XLA loops on any backend
+               (`solver_kernel="xla"`; on a CPU this is exact)
+  kernel       exact, with the velocity sweeps and position passes as one Pallas kernel
+               each (`solver_kernel="pallas"`; GPU only; on a GPU this is exact)
 
     python benchmarks/bench_lunar_speed.py --sizes 1024,4096 --json out.json
     python benchmarks/bench_lunar_speed.py --sizes 4096 --variants exact,plain,closed_form
+    python benchmarks/bench_lunar_speed.py --sizes 32,2048 --variants xla,kernel --gym-steps 0
 """
 
 from __future__ import annotations
@@ -47,6 +52,8 @@ VARIANTS = {
     "plain": (dict(compact_contacts=False), "vmap"),
     "closed_form": (dict(closed_form_sweeps=True), "batched"),
     "whole": (dict(compact_contacts=False), "whole"),
+    "xla": (dict(solver_kernel="xla"), "batched"),
+    "kernel": (dict(solver_kernel="pallas"), "batched"),
 }
 
 
@@ -116,6 +123,7 @@ def main(argv=None):
     ap.add_argument("--position-iterations", type=int, default=None)
     ap.add_argument("--sweep-unroll", type=int, default=None, help="LunarParams.sweep_unroll")
     ap.add_argument("--position-unroll", type=int, default=None, help="LunarParams.position_unroll")
+    ap.add_argument("--kernel-block", type=int, default=None, help="LunarParams.kernel_block")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     names = [v for v in args.variants.split(",") if v]
@@ -129,6 +137,7 @@ def main(argv=None):
         ("position_iterations", args.position_iterations),
         ("sweep_unroll", args.sweep_unroll),
         ("position_unroll", args.position_unroll),
+        ("kernel_block", args.kernel_block),
     ):
         if value is not None:
             base = base.replace(**{field: value})
@@ -198,6 +207,7 @@ def _solver(p) -> dict:
         position_iterations=p.position_iterations,
         sweep_unroll=p.sweep_unroll,
         position_unroll=p.position_unroll,
+        kernel_block=p.kernel_block,
     )
 
 
