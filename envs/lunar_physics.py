@@ -31,7 +31,9 @@ Everything is written for one env (vmap for a batch): small fixed-size arrays,
 parts have their own batching rules (`custom_vmap`) on a CPU: steps 3 and 5 run every
 env's joints alone and gather only the envs with contact points (or positions unsolved
 after 4 passes) for the full solve (`LunarParams.compact_contacts`), and with
-`closed_form_sweeps` step 3 runs in closed form where its clamps hold.
+`closed_form_sweeps` step 3 runs in closed form where its clamps hold. On a GPU
+(`LunarParams.solver_kernel`) steps 3 and 5 of a batch run as one Pallas kernel each
+(`lunar_kernel`), on the same scalar code.
 Body arrays hold the hull at index 0 and the legs at 1 and 2 (leg 0 is the one on
 the +x side, as the observation's index 6). Positions here are centres of mass.
 """

@@ -55,13 +55,22 @@ def _physics_step(mode):
     return jax.jit(jax.vmap(lambda b, m, t: phys.step(b, m, t, params)))
 
 
+# Float32 rounding, as it shows in each leaf: 1e-5 everywhere but the angular
+# velocities, where the legs' inertia (0.0018) turns an impulse's rounding (about 1e-8,
+# accumulated over up to 180 sweeps whose order of operations the two compilers fuse
+# differently) into up to about 1e-4 rad/s; 1.7e-5 was seen after the reset's 100 sweeps.
+ATOL = 1e-5
+ATOL_ANGVEL = 1e-4
+
+
 def _assert_same(x_tree, y_tree):
     """Float leaves within float32 rounding, integer and boolean leaves equal."""
     flat = jax.tree_util.tree_flatten_with_path(x_tree)[0]
     for (path, x), y in zip(flat, jax.tree.leaves(y_tree), strict=True):
         x, y, name = np.asarray(x), np.asarray(y), jax.tree_util.keystr(path)
         if np.issubdtype(x.dtype, np.floating):
-            np.testing.assert_allclose(y, x, rtol=1e-5, atol=1e-5, err_msg=name)
+            atol = ATOL_ANGVEL if name.endswith("angvel") else ATOL
+            np.testing.assert_allclose(y, x, rtol=1e-5, atol=atol, err_msg=name)
         else:
             np.testing.assert_array_equal(y, x, err_msg=name)
 

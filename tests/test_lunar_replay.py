@@ -73,18 +73,6 @@ def test_free_flight_and_first_touchdown_follow_box2d(traces):
         assert row["first_contact_ours"] == row["first_contact_box2d"], row
 
 
-# slow: the interpreted kernels compile for about 2 min on 2 cores
-@pytest.mark.slow
-def test_gpu_kernel_free_flight_and_first_touchdown_follow_box2d(traces):
-    """The same check through the GPU kernels (Pallas's interpreter on a CPU)."""
-    ep, res = _replay(traces, [0, 6, 12], n_steps=185,
-                      params=lunar.LunarParams(solver_kernel="interpret"))  # fmt: skip
-    for row in replay.summarise(ep, res):
-        assert row["free_flight_steps"] > 100
-        assert row["free_flight_err"] < 1e-3, row
-        assert row["first_contact_ours"] == row["first_contact_box2d"], row
-
-
 @pytest.mark.slow
 def test_replay_all_episodes(traces):
     ep, res = _replay(traces, None)
@@ -98,13 +86,14 @@ def test_replay_all_episodes(traces):
     assert outcome >= 0.75
 
 
-# long: the 20 episodes' 1000-step scan through the interpreted kernels takes many minutes
-# on 2 cores; CI's slow step flies three episodes through them (above)
+# slow: about 3 min on 2 cores through the interpreted kernels (the XLA replay: 1.7 min)
 @pytest.mark.slow
-@pytest.mark.long
 def test_gpu_kernel_replay_keeps_the_box2d_outcomes(traces):
-    """All 20 recorded episodes through the GPU kernels: the XLA path's bounds, and as
-    many of Box2D's outcomes as the XLA path keeps (19 of 20, docs/lunar.md)."""
+    """Every recorded episode through the GPU kernels (Pallas's interpreter on a CPU):
+    median free-flight error within 1e-3 of Box2D, the first touchdown on Box2D's step in
+    0.95 of the episodes that touch down, and at least 19 of every 20 of Box2D's outcomes
+    kept (on 2026-12-24 the kernels and the XLA path both kept 116 of the 120, and both
+    touched down on Box2D's step in 0.968 of them)."""
     ep, res = _replay(traces, None, params=lunar.LunarParams(solver_kernel="interpret"))
     rows = replay.summarise(ep, res)
     touched = [r for r in rows if r["first_contact_box2d"] >= 0]
@@ -112,5 +101,5 @@ def test_gpu_kernel_replay_keeps_the_box2d_outcomes(traces):
     ff_err = np.array([r["free_flight_err"] for r in touched])
     kept = sum(r["outcome_ours"] == r["outcome_box2d"] for r in rows)
     assert np.median(ff_err) < 1e-3
-    assert same_touch >= 0.9
-    assert kept >= 19, f"{kept} of {len(rows)} outcomes kept"
+    assert same_touch >= 0.95
+    assert kept >= 0.95 * len(rows), f"{kept} of {len(rows)} outcomes kept"
