@@ -67,6 +67,16 @@ def compile_variant(n_envs: int, n_steps: int, params, reset: str):
         chunk = 0 if reset == "whole" else None  # None: default_reset_chunk
         return batched_autoreset_step(world, states, actions, params, reset_chunk=chunk)
 
+    call, compile_s, _ = compile_rollout(n_envs, n_steps, params, step)
+    return call, compile_s
+
+
+def compile_rollout(n_envs: int, n_steps: int, params, step):
+    """(call, compile_s, compiled) for a scan of n_steps calls of step(states, actions)
+    on n_envs fresh landers with uniform random actions; call() runs it once and blocks
+    (already warmed up), compiled is the program (for its HLO)."""
+    world = lunar.LUNAR_LANDER
+
     def rollout(states, key):
         def body(carry, _):
             states, key = carry
@@ -89,7 +99,7 @@ def compile_variant(n_envs: int, n_steps: int, params, reset: str):
         jax.block_until_ready(state["states"].obs)
 
     call()  # warm-up: the first call also allocates
-    return call, compile_s
+    return call, compile_s, compiled
 
 
 def gymnasium_call(n_steps: int):

@@ -1,7 +1,7 @@
 """Where a lander step's time goes on this machine: the solver kernels against the rest.
 
 For each batch size, a jitted scan of `--steps` auto-reset steps with random actions
-(as `bench_lunar_speed.py` times it), medians of `--repeats` calls, for
+(`bench_lunar_speed.compile_rollout`, as that script times it), medians of `--repeats` calls, for
 
 - `full`: the world as the trainer steps it (Box2D's 180 / 60 iterations);
 - `one_iteration`: the same program with one velocity sweep and one position pass, so
@@ -21,27 +21,25 @@ from __future__ import annotations
 
 import argparse
 import re
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import jax
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import benchlib  # noqa: E402
+from bench_lunar_speed import compile_rollout  # noqa: E402
 
 from rsajax.envs import lunar  # noqa: E402
 from rsajax.envs import lunar_physics as phys  # noqa: E402
 from rsajax.envs.core import batched_autoreset_step  # noqa: E402
 
 
-def _compiled(n, steps, params, physics_only):
+def _step(params, physics_only):
+    """The step a variant times: the trainer's auto-reset step, or the physics alone."""
     world = lunar.LUNAR_LANDER
-    keys = jax.random.split(jax.random.PRNGKey(0), n)
-    states = jax.jit(jax.vmap(world.reset, in_axes=(0, None)))(keys, params)
 
-    def one(states, actions):
+    def step(states, actions):
         if not physics_only:
             return batched_autoreset_step(world, states, actions, params)
         ps = states.pipeline_state
@@ -50,34 +48,7 @@ def _compiled(n, steps, params, physics_only):
         )
         return states.replace(pipeline_state=ps.replace(bodies=bodies, memory=mem))
 
-    def rollout(states, key):
-        def body(carry, _):
-            s, k = carry
-            k, sub = jax.random.split(k)
-            a = jax.random.uniform(sub, (n, 2), minval=-1.0, maxval=1.0)
-            return (one(s, a), k), None
-
-        return jax.lax.scan(body, (states, key), None, length=steps)[0]
-
-    t0 = time.perf_counter()
-    compiled = jax.jit(rollout).lower(states, jax.random.PRNGKey(1)).compile()
-    return compiled, states, time.perf_counter() - t0
-
-
-def _time(compiled, states, repeats):
-    box = [(states, jax.random.PRNGKey(1))]
-
-    def call():
-        box[0] = compiled(*box[0])
-        jax.block_until_ready(box[0][0].obs)
-
-    call()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        call()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), times
+    return step
 
 
 def launches(hlo_text: str) -> dict:
@@ -147,8 +118,10 @@ def main(argv=None) -> int:
     rows = []
     for n in benchlib.parse_sizes(args.sizes, "--sizes"):
         for name, (params, physics_only) in variants.items():
-            compiled, states, compile_s = _compiled(n, args.steps, params, physics_only)
-            median, times = _time(compiled, states, args.repeats)
+            call, compile_s, compiled = compile_rollout(
+                n, args.steps, params, _step(params, physics_only)
+            )
+            median, times = benchlib.median_time(call, args.repeats)
             row = dict(n_envs=n, variant=name, compile_s=compile_s, times=times,
                        ms_per_step=1e3 * median / args.steps,
                        steps_per_s=n * args.steps / median)  # fmt: skip

@@ -249,12 +249,9 @@ def validate_params(params: LunarParams) -> LunarParams:
         raise ValueError("LunarParams.sweep_unroll must be >= 1")
     if params.position_unroll < 1:
         raise ValueError("LunarParams.position_unroll must be >= 1")
-    from .lunar_kernel import MODES
+    from .lunar_kernel import check_mode
 
-    if params.solver_kernel not in MODES:
-        raise ValueError(
-            f"LunarParams.solver_kernel must be one of {MODES}, got {params.solver_kernel!r}"
-        )
+    check_mode(params.solver_kernel)
     block = params.kernel_block
     if not isinstance(block, int) or block < 1 or block & (block - 1):
         raise ValueError(f"LunarParams.kernel_block must be a power of two, got {block!r}")

@@ -39,13 +39,18 @@ F32 = jnp.float32
 MODES = ("auto", "xla", "pallas", "interpret")
 
 
+def check_mode(mode: str) -> None:
+    """Raise ValueError naming the problem unless `mode` is one of `MODES`."""
+    if mode not in MODES:
+        raise ValueError(f"LunarParams.solver_kernel must be one of {MODES}, got {mode!r}")
+
+
 def kernel_mode(params) -> str | None:
     """How `params` run the solver loops here: None (XLA), "pallas" or "interpret".
 
     Resolved while tracing: "auto" is "pallas" when the default backend is a GPU."""
     mode = params.solver_kernel
-    if mode not in MODES:
-        raise ValueError(f"LunarParams.solver_kernel must be one of {MODES}, got {mode!r}")
+    check_mode(mode)
     if mode == "auto":
         return "pallas" if jax.default_backend() == "gpu" else None
     if mode == "xla":
@@ -65,9 +70,18 @@ def _call(i, fn, *args):
     return fn(*args)
 
 
-def _as_kernel_dtype(x):
+def _kernel_dtype(dt):
     # bool refs are not portable across Pallas backends: carried as int32
-    return x.astype(jnp.int32) if x.dtype == jnp.bool_ else x
+    return jnp.int32 if dt == jnp.bool_ else dt
+
+
+def _to_kernel(x):
+    return x.astype(_kernel_dtype(x.dtype))
+
+
+def _from_kernel(x, dt):
+    """A value carried as `_kernel_dtype(dt)` back as dt."""
+    return x != 0 if dt == jnp.bool_ else x
 
 
 def _over_env_blocks(fn, args, n, block, interpret):
@@ -84,7 +98,7 @@ def _over_env_blocks(fn, args, n, block, interpret):
     out_struct = jax.eval_shape(lambda *a: fn(*jax.tree.unflatten(treedef, a)), *per_env)
     out_leaves, out_treedef = jax.tree.flatten(out_struct)
     n_pad = block * math.ceil(n / block)
-    cols = [_as_kernel_dtype(x) for x in leaves]
+    cols = [_to_kernel(x) for x in leaves]
     if n_pad != n:
         cols = [jnp.pad(x, (0, n_pad - n), mode="edge") for x in cols]
     in_dtypes = [x.dtype for x in leaves]
@@ -92,15 +106,14 @@ def _over_env_blocks(fn, args, n, block, interpret):
 
     def kernel(*refs):
         in_refs, out_refs = refs[: len(cols)], refs[len(cols) :]
-        values = [
-            r[...] != 0 if dt == jnp.bool_ else r[...]
-            for r, dt in zip(in_refs, in_dtypes, strict=True)
-        ]
+        values = [_from_kernel(r[...], dt) for r, dt in zip(in_refs, in_dtypes, strict=True)]
         result = jax.tree.leaves(fn(*jax.tree.unflatten(treedef, values)))
         for r, v in zip(out_refs, result, strict=True):
-            r[...] = jnp.broadcast_to(_as_kernel_dtype(jnp.asarray(v)), (block,))
+            r[...] = jnp.broadcast_to(_to_kernel(jnp.asarray(v)), (block,))
 
-    spec = _block_spec(block)
+    from jax.experimental import pallas as pl
+
+    spec = pl.BlockSpec((block,), lambda i: (i,))
     compiler_params = None
     if not interpret:
         from jax.experimental.pallas import triton as pl_triton
@@ -108,8 +121,6 @@ def _over_env_blocks(fn, args, n, block, interpret):
         # one env per thread: a warp per 32 envs; a kernel this long gains nothing
         # from software pipelining (it loads once and stores once)
         compiler_params = pl_triton.CompilerParams(num_warps=max(1, block // 32), num_stages=1)
-    from jax.experimental import pallas as pl
-
     outs = pl.pallas_call(
         kernel,
         out_shape=[jax.ShapeDtypeStruct((n_pad,), _kernel_dtype(dt)) for dt in out_dtypes],
@@ -120,21 +131,8 @@ def _over_env_blocks(fn, args, n, block, interpret):
         interpret=interpret,
         name="lunar_solver",
     )(*cols)
-    outs = [
-        (o[:n] != 0) if dt == jnp.bool_ else o[:n].astype(dt)
-        for o, dt in zip(outs, out_dtypes, strict=True)
-    ]
+    outs = [_from_kernel(o[:n], dt) for o, dt in zip(outs, out_dtypes, strict=True)]
     return jax.tree.unflatten(out_treedef, outs)
-
-
-def _kernel_dtype(dt):
-    return jnp.int32 if dt == jnp.bool_ else dt
-
-
-def _block_spec(block):
-    from jax.experimental import pallas as pl
-
-    return pl.BlockSpec((block,), lambda i: (i,))
 
 
 def _per_env_kernel(fn, block, interpret):

@@ -1428,12 +1428,6 @@ def _loop(n, body, init, unroll):
     return jax.lax.fori_loop(0, n, body, init, unroll=max(1, min(int(unroll), n)))
 
 
-# With the GPU kernels, unroll the TOI's eight short loop trips (each trip of a rolled
-# loop waits on the host there). Never on a CPU: unrolled, XLA:CPU's fusion recomputes
-# the chains so much that one step at 8 envs ran for minutes.
-_UNROLL_TOI = False
-
-
 def _kernel_setting(params):
     """(block, interpret) when `params` run the solver loops as Pallas kernels
     (`LunarParams.solver_kernel`, resolved for the backend being traced for), else None."""
@@ -1637,9 +1631,8 @@ def step(
 
     # 7. continuous collision of the legs against the ground, and the hull's TOI touch
     new_bodies, toi_touch = _leg_time_of_impact(
-        bodies, new_bodies, terrain, params, inv_m, inv_i, friction, vel_iters,
-        unroll_toi=_UNROLL_TOI and kernel is not None and not kernel[1],
-    )  # fmt: skip
+        bodies, new_bodies, terrain, params, inv_m, inv_i, friction, vel_iters, unroll
+    )
     toi_touch = toi_touch & ~falls_asleep
     seg_touch = seg_touch | toi_touch
     leg_contact = leg_contact | jnp.any(toi_touch & ~mem.leg_touching, axis=1)
@@ -1692,9 +1685,7 @@ def polygon_separation(com, angle, local_center, local_v, local_n, terrain):
     return jnp.min(jnp.maximum(edge_sep, poly_sep))
 
 
-def _leg_time_of_impact(
-    start, end, terrain, params, inv_m, inv_i, friction, vel_iters, unroll_toi=False
-):
+def _leg_time_of_impact(start, end, terrain, params, inv_m, inv_i, friction, vel_iters, unroll):
     """Box2D's SolveTOI for each leg that would end the step too deep in the ground.
 
     The leg is moved back along its sweep (linear in centre and angle) to where its
@@ -1731,8 +1722,8 @@ def _leg_time_of_impact(
             )
 
         one = jnp.ones((), F32)
-        lo, s_lo, hi, s_hi = _loop(
-            params.toi_root_iterations, secant, (0.0 * one, s_start, one, s_end), unroll_toi
+        lo, s_lo, hi, s_hi = jax.lax.fori_loop(
+            0, params.toi_root_iterations, secant, (0.0 * one, s_start, one, s_end)
         )
         alpha = jnp.clip(lo + (s_lo - target) * _safe_div(hi - lo, s_lo - s_hi), lo, hi)
         c = c0 + alpha * (c1 - c0)
@@ -1758,10 +1749,7 @@ def _leg_time_of_impact(
             return _s_where(ok, cc, nc), jnp.where(ok, aa, na), ok | (ms >= -1.5 * LINEAR_SLOP)
 
         cc, aa, _ = _loop(
-            params.toi_position_iterations,
-            push_out,
-            ((c[0], c[1]), a, jnp.zeros((), bool)),
-            unroll_toi,
+            params.toi_position_iterations, push_out, ((c[0], c[1]), a, jnp.zeros((), bool)), False
         )
         cc = jnp.stack(cc)
         # velocity solve of the leg's contacts alone, no warm start
@@ -1788,7 +1776,7 @@ def _leg_time_of_impact(
 
         none = tuple((zero, zero) for _ in range(N_SLOTS))
         v2_, w2_, _, _ = _loop(
-            params.toi_velocity_iterations, body, ((v[0], v[1]), w, none, none), unroll_toi
+            params.toi_velocity_iterations, body, ((v[0], v[1]), w, none, none), False
         )
         v2_ = jnp.stack(v2_)
         h = (1.0 - alpha) * dt

@@ -606,10 +606,12 @@ def validate(config: TrainConfig) -> None:
         f"the fuel term needs a lunar world's engine powers; {e.name!r} has none (set false)",
     )
     _require(e.solver_unroll >= 1, "env.solver_unroll", f"must be >= 1, got {e.solver_unroll}")
+    from rsajax.envs.lunar_kernel import MODES as SOLVER_KERNELS
+
     _require(
-        e.solver_kernel in ("auto", "xla", "pallas", "interpret"),
+        e.solver_kernel in SOLVER_KERNELS,
         "env.solver_kernel",
-        f"must be one of auto, xla, pallas, interpret; got {e.solver_kernel!r}",
+        f"must be one of {', '.join(SOLVER_KERNELS)}; got {e.solver_kernel!r}",
     )
     _require(
         e.solver_kernel == "auto" or e.name.startswith("lunar"),

@@ -2,10 +2,12 @@
 
 The kernels run on a GPU; here they run through Pallas's interpreter
 (`solver_kernel="interpret"`), which executes the kernel's own program (the same
-per-block code, loops and masks) with XLA:CPU, so the default suite guards the kernel
-path without a GPU: it must give the XLA path's states to float32 rounding, fly as
-gymnasium's Box2D flies, land where the Box2D traces land, and lower to Triton for a
-GPU. Every test here has `gpu_kernel` in its name (`pytest -k gpu_kernel`).
+per-block code, loops and masks) with XLA:CPU, so the test suite guards the kernel path
+without a GPU: the default suite lowers the trainer's step to Triton for a GPU, and the
+slow suite (CI runs it) checks that the kernels give the XLA path's states to float32
+rounding (here), fly as gymnasium's Box2D flies (tests/test_lunar_gym.py) and land
+where the Box2D traces land (tests/test_lunar_replay.py). Every such test has
+`gpu_kernel` in its name (`pytest -m "slow or not slow" -k gpu_kernel`).
 """
 
 from __future__ import annotations
